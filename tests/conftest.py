@@ -1,5 +1,6 @@
 """Shared fixtures: the shipped suite, one compiled environment per task, a tiny sequence
-config, and one torch thread for the whole session."""
+config, one torch thread for the whole session, and fresh results databases (SQLite and
+PostgreSQL)."""
 
 from __future__ import annotations
 
@@ -7,11 +8,23 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from collections.abc import Iterator
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
+from sqlalchemy import Engine, create_engine, inspect, text
+from sqlalchemy.engine import make_url
+from sqlalchemy.pool import NullPool
 
+from lrlbench.db import Store
 from lrlbench.envs import FlatEnv, Suite, load_flat, load_suite
 from lrlbench.sac.config import SACConfig
 
@@ -58,3 +71,139 @@ def suite() -> Suite:
 @pytest.fixture(scope="session")
 def flat_envs() -> dict[str, FlatEnv]:
     return {t: load_flat(t, seed=0, suite=SUITE) for t in TASK_IDS}
+
+
+# -- results databases: every database test runs on SQLite and on a real PostgreSQL server ----
+
+POSTGRES_ENV = "LRLBENCH_TEST_POSTGRES"  # an admin URL that may CREATE DATABASE; .ci/run sets it
+
+
+@pytest.fixture(scope="session")
+def postgres_admin() -> str:
+    """The test server's URL. Unset: PostgreSQL cases skip (CI sets it, so they run there);
+    set but unreachable: they fail, so a broken server can never pass as a skip."""
+    url = os.environ.get(POSTGRES_ENV)
+    if not url:
+        pytest.skip(f"set {POSTGRES_ENV}=postgresql://USER:PASSWORD@HOST/DB to run the "
+                    f"PostgreSQL cases (.ci/run does)")
+    try:
+        with _admin_engine(url).connect() as conn:
+            conn.execute(text("SELECT 1"))
+    except Exception as e:
+        pytest.fail(f"{POSTGRES_ENV} is set but the server does not answer: {e}")
+    return url
+
+
+def _admin_engine(url: str) -> Engine:
+    parsed = make_url(url)
+    if parsed.drivername == "postgresql":
+        parsed = parsed.set(drivername="postgresql+psycopg")
+    return create_engine(parsed, isolation_level="AUTOCOMMIT", poolclass=NullPool)
+
+
+def _databases(backend: str, request: pytest.FixtureRequest, tmp_path: Path
+               ) -> Iterator[Callable[[], str]]:
+    created: list[str] = []
+    engine = _admin_engine(request.getfixturevalue("postgres_admin")) \
+        if backend == "postgresql" else None
+
+    def new() -> str:
+        name = f"lrlbench_test_{uuid.uuid4().hex[:12]}"
+        if engine is None:
+            return f"sqlite:///{tmp_path / (name + '.sqlite')}"
+        with engine.connect() as conn:
+            conn.execute(text(f'CREATE DATABASE "{name}"'))
+        created.append(name)
+        return engine.url.set(database=name).render_as_string(hide_password=False)
+
+    yield new
+    if engine is not None:
+        with engine.connect() as conn:
+            for name in created:
+                conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def new_db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Callable[[], str]]:
+    """A factory of URLs of new, empty databases of one backend (a file, or a server database
+    created for the test and dropped after it)."""
+    yield from _databases(request.param, request, tmp_path)
+
+
+@pytest.fixture
+def db_url(new_db_url: Callable[[], str]) -> str:
+    return new_db_url()
+
+
+@pytest.fixture
+def postgres_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    """One new, empty PostgreSQL database, for what only PostgreSQL has."""
+    for new in _databases("postgresql", request, tmp_path):
+        yield new()
+
+
+def dump(url: str) -> dict[str, list[tuple]]:
+    """Every row of every table, to show that a refused operation changed nothing."""
+    engine = create_engine(url, poolclass=NullPool)
+    try:
+        with engine.connect() as conn:
+            return {t: sorted((tuple(r) for r in conn.execute(text(f'SELECT * FROM "{t}"'))),
+                              key=repr)
+                    for t in sorted(inspect(conn).get_table_names())}
+    finally:
+        engine.dispose()
+
+
+# -- the command line, end to end ------------------------------------------------------------
+
+def lrlbench(*args: str, cwd: Path | None = None, timeout: float = 300
+             ) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "lrlbench", *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=cwd, env={**os.environ, "COLUMNS": "200"})
+
+
+def as_url(db: Path | str) -> str:
+    """A database given as a SQLite file path or as a URL."""
+    return db if isinstance(db, str) and "://" in db else f"sqlite:///{db}"
+
+
+def rows(db: Path | str, sql: str) -> list[tuple]:
+    """Rows of a query on a database (a SQLite path or any URL), read without the Store."""
+    if not (isinstance(db, str) and "://" in db):
+        with sqlite3.connect(db) as con:
+            return con.execute(sql).fetchall()
+    engine = create_engine(db, poolclass=NullPool)
+    try:
+        with engine.connect() as conn:
+            return [tuple(r) for r in conn.execute(text(sql))]
+    finally:
+        engine.dispose()
+
+
+def final_matrices(db: Path | str) -> dict[tuple, np.ndarray]:
+    """p[i, j] of every job of the latest experiment, by (method, order, seed)."""
+    store = Store(as_url(db))
+    exp = store.experiment_id(store.latest_experiment())
+    matrices = {(j.method, j.order_id, j.seed): store.p_matrix(j.id) for j in store.jobs(exp)}
+    store.close()
+    return matrices
+
+
+def interrupted_run(db: Path, *extra: str, until: str = "checkpoint is not null"
+                    ) -> tuple[int, str]:
+    """Start a long smoke run, wait until a job row matches `until`, then Ctrl-C it."""
+    proc = subprocess.Popen([sys.executable, "-m", "lrlbench", "run", "--algo", "sac",
+                             "--preset", "smoke", "--db", str(db), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        try:
+            if rows(db, f"select 1 from jobs where {until}"):
+                break
+        except Exception:  # no tables yet
+            pass
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGINT)
+    out, _ = proc.communicate(timeout=60)
+    return proc.returncode, out

@@ -1,5 +1,6 @@
-"""The results database: schema guard rails, idempotent writes, leases and fencing, and several
-processes claiming from one SQLite file at once."""
+"""The results database on SQLite and on a real PostgreSQL server (the same tests, parametrised
+on the URL): schema guard rails and migrations, idempotent writes, leases and fencing, and
+several processes claiming jobs at once."""
 
 from __future__ import annotations
 
@@ -8,13 +9,21 @@ import multiprocessing as mp
 import os
 import re
 import sqlite3
-from collections.abc import Iterator
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
+from conftest import dump
+from sqlalchemy import create_engine, text
+from sqlalchemy import exc as sa_exc
 
 import lrlbench
 from lrlbench.db import (
@@ -29,7 +38,9 @@ from lrlbench.db import (
     Store,
     TrainRow,
     UnknownExperimentError,
+    migrate,
 )
+from lrlbench.db.models import Base
 
 PROV = Provenance("0" * 40, False, {"lrlbench": "test"}, "testhost")
 ORDER = ("T0", "T1", "T2")
@@ -68,8 +79,8 @@ def db_path(tmp_path: Path) -> Path:
 
 
 @pytest.fixture
-def store(db_path: Path) -> Iterator[Store]:
-    s = Store(sqlite_url(db_path))
+def store(db_url: str) -> Iterator[Store]:
+    s = Store(db_url)
     s.init_schema()
     yield s
     s.close()
@@ -84,41 +95,144 @@ def assert_one_line_error(excinfo: pytest.ExceptionInfo[DatabaseError], *needles
 
 # -- schema --------------------------------------------------------------------------------------
 
-def test_schema_created_once_and_reinit_is_a_noop(db_path: Path) -> None:
-    first = Store(sqlite_url(db_path))
+TABLES = {"meta", "experiments", "jobs", "evaluations", "train_log", "attempts"}
+
+
+def test_schema_created_once_and_reinit_is_a_noop(db_url: str) -> None:
+    first = Store(db_url)
     first.init_schema()
-    tables = {"meta", "experiments", "jobs", "evaluations", "train_log"}
-    assert {t: first.count_rows(t) for t in tables} == {
-        "meta": 2, "experiments": 0, "jobs": 0, "evaluations": 0, "train_log": 0}
+    assert {t: first.count_rows(t) for t in TABLES} == {
+        "meta": 2, "experiments": 0, "jobs": 0, "evaluations": 0, "train_log": 0, "attempts": 0}
     first.close()
-    with sqlite3.connect(db_path) as conn:
-        assert dict(conn.execute("SELECT key, value FROM meta")) == {
-            "schema_version": str(SCHEMA_VERSION), "lrlbench_version": lrlbench.__version__}
-        assert conn.execute("PRAGMA journal_mode").fetchone() == ("wal",)
-    before = file_hash(db_path)
-    again = Store(sqlite_url(db_path))
+    before = dump(db_url)
+    assert dict(before["meta"]) == {"schema_version": str(SCHEMA_VERSION),
+                                    "lrlbench_version": lrlbench.__version__}
+    assert before["alembic_version"] == [(migrate.head_revision(),)]
+    again = Store(db_url)
     again.init_schema()
     again.close()
+    assert dump(db_url) == before
+
+
+def test_sqlite_file_in_wal_mode_and_reinit_leaves_its_bytes(db_path: Path) -> None:
+    Store(sqlite_url(db_path)).init_schema()
+    with sqlite3.connect(db_path) as conn:
+        assert conn.execute("PRAGMA journal_mode").fetchone() == ("wal",)
+    before = file_hash(db_path)
+    Store(sqlite_url(db_path)).init_schema()
     assert file_hash(db_path) == before
+
+
+def test_migrations_build_exactly_the_models(db_url: str) -> None:
+    """A new column in models.py without its migration (or the reverse) fails here."""
+    Store(db_url).init_schema()
+    engine = create_engine(db_url)
+    with engine.connect() as conn:
+        assert compare_metadata(MigrationContext.configure(conn), Base.metadata) == []
+    engine.dispose()
+
+
+def set_schema_version(url: str, version: int) -> None:
+    engine = create_engine(url)
+    with engine.begin() as conn:
+        conn.execute(text("UPDATE meta SET value = :v WHERE key = 'schema_version'"),
+                     {"v": str(version)})
+    engine.dispose()
 
 
 @pytest.mark.parametrize(("version", "needle"), [
-    (99, "written by a newer lrlbench (schema 99; this one reads up to 1); upgrade lrlbench"),
-    (0, "run `lrlbench db upgrade`"),
+    (99, "written by a newer lrlbench (schema 99; this one reads up to 2); upgrade lrlbench"),
+    (1, "has schema 1, older than this lrlbench's 2; back it up, then run `lrlbench db upgrade "
+        "--db "),
 ])
-def test_other_schema_version_refused_untouched(db_path: Path, version: int, needle: str) -> None:
-    s = Store(sqlite_url(db_path))
-    s.init_schema()
-    s.close()
-    conn = sqlite3.connect(db_path)
-    conn.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(version),))
-    conn.commit()
-    conn.close()
-    before = file_hash(db_path)
+def test_other_schema_version_refused_untouched(db_url: str, version: int, needle: str) -> None:
+    Store(db_url).init_schema()
+    set_schema_version(db_url, version)
+    before = dump(db_url)
     with pytest.raises(DatabaseError) as excinfo:
-        Store(sqlite_url(db_path)).init_schema()
-    assert_one_line_error(excinfo, needle, str(db_path))
-    assert file_hash(db_path) == before
+        Store(db_url).init_schema()
+    assert_one_line_error(excinfo, needle)
+    with pytest.raises(DatabaseError):
+        Store(db_url).check_version()  # what `lrlbench report` asks
+    if version > SCHEMA_VERSION:
+        with pytest.raises(DatabaseError, match="newer lrlbench"):
+            Store(db_url).upgrade()
+    assert dump(db_url) == before
+
+
+def schema_1_database(url: str, *, legacy: bool) -> dict[str, list[tuple]]:
+    """A database as lrlbench wrote it at schema 1 (legacy: before migrations existed, so
+    without alembic_version), holding one experiment with a job and its results."""
+    engine = create_engine(url)
+    with engine.begin() as conn:
+        migrate.upgrade(conn, "0001")
+        if legacy:
+            conn.execute(text("DROP TABLE alembic_version"))
+        conn.execute(text("INSERT INTO meta VALUES ('lrlbench_version', '0.1.0')"))
+        conn.execute(text(
+            "INSERT INTO experiments (id, name, config_json, config_hash, git_sha, dirty, "
+            "versions_json, host, created_at) VALUES (1, 'old', '{}', 'h', NULL, false, '{}', "
+            "'host', '2025-01-01 00:00:00')"))
+        conn.execute(text(
+            "INSERT INTO jobs (id, experiment_id, method, order_id, order_json, seed, state, "
+            "attempt, task_index, step, checkpoint, lease_expires_at) VALUES (1, 1, 'sac', "
+            "'forward', "
+            "'[\"T0\", \"T1\", \"T2\"]', 0, 'running', 1, 1, 640, 'ckpt/job1.pt', "
+            "'2025-01-01 00:10:00')"))
+        conn.execute(text(
+            "INSERT INTO evaluations (job_id, kind, trained_task_index, eval_task_index, "
+            "eval_task_id, global_step, mean_return, std_return, success_rate, n_episodes, "
+            "created_at) VALUES (1, 'final', 0, 0, 'T0', 320, 12.5, 1.0, 0.4, 5, "
+            "'2025-01-01 00:00:01')"))
+    engine.dispose()
+    return dump(url)
+
+
+@pytest.mark.parametrize("legacy", [False, True], ids=["alembic", "pre-alembic"])
+def test_older_schema_refused_until_upgraded_keeping_its_data(db_url: str, legacy: bool) -> None:
+    old = schema_1_database(db_url, legacy=legacy)
+    with pytest.raises(DatabaseError, match=r"run `lrlbench db upgrade --db "):
+        Store(db_url).init_schema()
+    assert dump(db_url) == old
+
+    store = Store(db_url)
+    assert store.upgrade() == (1, SCHEMA_VERSION)
+    assert store.upgrade() == (SCHEMA_VERSION, SCHEMA_VERSION)
+    store.init_schema()  # accepted now
+    new = dump(db_url)
+    assert {t: rows for t, rows in new.items() if t in old and t not in ("meta",
+                                                                           "alembic_version")} \
+        == {t: rows for t, rows in old.items() if t not in ("meta", "alembic_version")}
+    assert dict(new["meta"]) == {"schema_version": str(SCHEMA_VERSION), "lrlbench_version": "0.1.0"}
+    assert new["alembic_version"] == [(migrate.head_revision(),)] and new["attempts"] == []
+    np.testing.assert_array_equal(store.p_matrix(1)[0], [12.5, np.nan, np.nan])
+    # The upgraded database works: the old job is claimed (its lease long expired) and resumes.
+    job = store.claim_job(1, "w", LEASE)
+    assert job is not None and (job.attempt, job.checkpoint) == (2, "ckpt/job1.pt")
+    assert [(a.attempt, a.worker, a.checkpoint) for a in store.attempts(job.id)] == [
+        (2, "w", "ckpt/job1.pt")]
+    if db_url.startswith("sqlite"):
+        backup = Path(db_url.removeprefix("sqlite:///") + ".schema1.bak")
+        assert dump(sqlite_url(backup)) == old
+
+
+def test_db_commands(db_url: str) -> None:
+    """`lrlbench db info` changes nothing and names the state; `db upgrade` migrates."""
+    schema_1_database(db_url, legacy=False)
+    before = dump(db_url)
+    info = subprocess.run([sys.executable, "-m", "lrlbench", "db", "info", "--db", db_url],
+                          capture_output=True, text=True, env={**os.environ, "COLUMNS": "200"})
+    assert info.returncode == 0, info.stderr
+    assert "older: run `lrlbench db upgrade" in info.stdout and "0001 (head 0002)" in info.stdout
+    assert dump(db_url) == before
+    refused = subprocess.run([sys.executable, "-m", "lrlbench", "status", "--db", db_url],
+                             capture_output=True, text=True, env={**os.environ, "COLUMNS": "200"})
+    assert refused.returncode == 2 and "lrlbench db upgrade --db" in refused.stderr
+    assert dump(db_url) == before
+    up = subprocess.run([sys.executable, "-m", "lrlbench", "db", "upgrade", "--db", db_url],
+                        capture_output=True, text=True, env={**os.environ, "COLUMNS": "200"})
+    assert up.returncode == 0 and "upgraded from schema 1 to 2" in up.stdout
+    assert Store(db_url).info()["state"] == "current"
 
 
 def test_text_file_refused_untouched(tmp_path: Path) -> None:
@@ -160,7 +274,7 @@ def test_unwritable_directory_refused(tmp_path: Path, case: str) -> None:
 
 # -- jobs and writes ----------------------------------------------------------------------------
 
-def test_add_jobs_idempotent(store: Store, db_path: Path) -> None:
+def test_add_jobs_idempotent(store: Store, db_url: str) -> None:
     eid = store.get_or_create_experiment("e", {"lr": 3e-4}, provenance=PROV)
     assert store.add_jobs(eid, specs(3)) == 3
     claimed = store.claim_job(eid, "w", LEASE)
@@ -171,12 +285,12 @@ def test_add_jobs_idempotent(store: Store, db_path: Path) -> None:
         (0, JobState.RUNNING, 1), (1, JobState.PENDING, 0), (2, JobState.PENDING, 0),
         (3, JobState.PENDING, 0)]
     assert jobs[0].order == ORDER
-    conn = sqlite3.connect(db_path)
-    with pytest.raises(sqlite3.IntegrityError, match="UNIQUE"):
-        conn.execute("INSERT INTO jobs (experiment_id, method, order_id, order_json, seed, state, "
-                     "attempt, task_index, step) VALUES (?, 'sac', 'forward', '[]', 0, 'pending', "
-                     "0, 0, 0)", (eid,))
-    conn.close()
+    engine = create_engine(db_url)
+    with pytest.raises(sa_exc.IntegrityError, match=r"(?i)unique"), engine.begin() as conn:
+        conn.execute(text("INSERT INTO jobs (experiment_id, method, order_id, order_json, seed, "
+                          "state, attempt, task_index, step) VALUES (:e, 'sac', 'forward', '[]', "
+                          "0, 'pending', 0, 0, 0)"), {"e": eid})
+    engine.dispose()
 
 
 def test_replayed_writes_stored_once(store: Store) -> None:
@@ -202,11 +316,11 @@ def test_replayed_writes_stored_once(store: Store) -> None:
     assert store.evaluations(job_id=job.id, kind=EvalKind.INITIAL) == []
 
 
-def test_expired_lease_reclaimed_and_zombie_fenced(db_path: Path, store: Store) -> None:
+def test_expired_lease_reclaimed_and_zombie_fenced(db_url: str, store: Store) -> None:
     eid = store.get_or_create_experiment("e", {}, provenance=PROV)
     store.add_jobs(eid, specs(1))
     clock_a, clock_b = Clock(), Clock()
-    a, b = Store(sqlite_url(db_path), clock=clock_a), Store(sqlite_url(db_path), clock=clock_b)
+    a, b = Store(db_url, clock=clock_a), Store(db_url, clock=clock_b)
     old = a.claim_job(eid, "worker-a", LEASE)
     assert old is not None and old.attempt == 1
     assert a.set_checkpoint(old.id, old.attempt, "ckpt/task0.pt")
@@ -231,6 +345,8 @@ def test_expired_lease_reclaimed_and_zombie_fenced(db_path: Path, store: Store) 
     assert store.jobs(eid) == before
     assert (store.count_rows("evaluations"), store.count_rows("train_log")) == (1, 0)
     assert before[0].worker == "worker-b" and before[0].state == JobState.RUNNING
+    assert [(x.attempt, x.worker, x.checkpoint) for x in store.attempts(old.id)] == [
+        (1, "worker-a", None), (2, "worker-b", "ckpt/task0.pt")]
 
     assert b.heartbeat(new.id, new.attempt, task_index=1, step=5, steps_per_s=9.0,
                        lease_seconds=LEASE)
@@ -261,7 +377,9 @@ def test_release_fail_and_retry(store: Store) -> None:
 
 # -- concurrency ----------------------------------------------------------------------------
 
-N_WORKERS, N_JOBS = 4, 24
+N_JOBS = 24
+# SQLite serialises writers on one host; PostgreSQL is where many processes really race.
+N_WORKERS = {"sqlite": 4, "postgresql": 8}
 
 
 def claim_all(url: str, fresh_url: str, eid: int, name: str, barrier: Any, results: Any) -> None:
@@ -285,29 +403,30 @@ def claim_all(url: str, fresh_url: str, eid: int, name: str, barrier: Any, resul
     results.put((race_id, claimed, error))
 
 
-def test_concurrent_workers_claim_each_job_once(store: Store, db_path: Path,
-                                                tmp_path: Path) -> None:
+def test_concurrent_workers_claim_each_job_once(store: Store, db_url: str,
+                                                new_db_url: Callable[[], str]) -> None:
     eid = store.get_or_create_experiment("e", {}, provenance=PROV)
     store.add_jobs(eid, specs(N_JOBS))
+    n_workers = N_WORKERS[store.backend]
     ctx = mp.get_context("spawn")
-    barrier, results = ctx.Barrier(N_WORKERS), ctx.Queue()
-    fresh = tmp_path / "fresh.sqlite"
-    procs = [ctx.Process(target=claim_all, args=(sqlite_url(db_path), sqlite_url(fresh), eid,
-                                                 f"w{k}", barrier, results))
-             for k in range(N_WORKERS)]
+    barrier, results = ctx.Barrier(n_workers), ctx.Queue()
+    fresh = new_db_url()
+    procs = [ctx.Process(target=claim_all, args=(db_url, fresh, eid, f"w{k}", barrier, results))
+             for k in range(n_workers)]
     for p in procs:
         p.start()
     outcomes = [results.get(timeout=120) for _ in procs]
     for p in procs:
         p.join(timeout=30)
-    assert [error for _, _, error in outcomes] == [None] * N_WORKERS
+    assert [error for _, _, error in outcomes] == [None] * n_workers
     assert len({race_id for race_id, _, _ in outcomes}) == 1
     claims = [c for _, claimed, _ in outcomes for c in claimed]
     assert sorted(claims) == [(j.id, 1) for j in store.jobs(eid)]
     assert {j.state for j in store.jobs(eid)} == {JobState.DONE}
     assert store.count_rows("evaluations") == N_JOBS
     assert store.experiment_names() == ["e", "race"]
-    fresh_store = Store(sqlite_url(fresh))
+    assert store.count_rows("attempts") == N_JOBS
+    fresh_store = Store(fresh)
     assert fresh_store.count_rows("meta") == 2
     fresh_store.close()
 
@@ -358,3 +477,29 @@ def test_provenance_collected_from_this_environment() -> None:
     assert prov.host
     if prov.git_sha is not None:  # imported from a git checkout
         assert re.fullmatch("[0-9a-f]{40}", prov.git_sha)
+
+
+# -- PostgreSQL only --------------------------------------------------------------------------
+
+def test_postgres_leases_use_the_database_clock(postgres_url: str) -> None:
+    url = postgres_url
+    plain = url.replace("postgresql+psycopg://", "postgresql://")  # as users type it
+    a, b = Store(plain), Store(url)
+    a.init_schema()
+    eid = a.get_or_create_experiment("e", {}, provenance=PROV)
+    a.add_jobs(eid, specs(1))
+    job = a.claim_job(eid, "worker-a", 1.0)
+    assert job is not None
+    engine = create_engine(url)
+    with engine.connect() as conn:
+        db_now = conn.scalar(text("SELECT timezone('UTC', now())")).replace(tzinfo=UTC)
+    engine.dispose()
+    row = a.jobs(eid)[0]
+    assert abs((row.heartbeat_at - db_now).total_seconds()) < 2
+    assert row.lease_expires_at - row.heartbeat_at == timedelta(seconds=1)
+    assert b.claim_job(eid, "worker-b", 1.0) is None
+    time.sleep(1.2)
+    again = b.claim_job(eid, "worker-b", 1.0)
+    assert again is not None and again.attempt == 2
+    assert not a.heartbeat(job.id, job.attempt, task_index=0, step=1, steps_per_s=1.0,
+                           lease_seconds=1.0)

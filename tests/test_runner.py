@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import sqlite3
 import subprocess
 import sys
 import time
@@ -12,54 +11,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from lrlbench.db.store import Store
+from conftest import final_matrices, interrupted_run, lrlbench, rows
 
 SMOKE = ["--preset", "smoke", "--workers", "1"]
 
 
-def lrlbench(*args: str, cwd: Path | None = None, timeout: float = 300
-             ) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "lrlbench", *args], capture_output=True,
-                          text=True, timeout=timeout, cwd=cwd, env={**os.environ, "COLUMNS": "200"})
-
-
-def rows(db: Path, sql: str) -> list[tuple]:
-    with sqlite3.connect(db) as con:
-        return con.execute(sql).fetchall()
-
-
-def interrupted_run(db: Path, *extra: str, until: str = "checkpoint is not null"
-                    ) -> tuple[int, str]:
-    """Start a long smoke run, wait until a job row matches `until`, then Ctrl-C it."""
-    proc = subprocess.Popen([sys.executable, "-m", "lrlbench", "run", "--algo", "sac",
-                             "--preset", "smoke", "--workers", "1", "--db", str(db), *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
-    deadline = time.time() + 120
-    while time.time() < deadline:
-        try:
-            if rows(db, f"select 1 from jobs where {until}"):
-                break
-        except sqlite3.OperationalError:
-            pass
-        time.sleep(0.1)
-    os.killpg(proc.pid, signal.SIGINT)
-    out, _ = proc.communicate(timeout=60)
-    return proc.returncode, out
-
-
-def final_matrices(db: Path) -> dict[tuple, np.ndarray]:
-    store = Store(f"sqlite:///{db}")
-    exp = store.experiment_id(store.latest_experiment())
-    return {(j.method, j.order_id, j.seed): store.p_matrix(j.id) for j in store.jobs(exp)}
-
-
 @pytest.mark.slow
-def test_run_stores_every_evaluation_once_and_rerun_adds_nothing(tmp_path):
-    db = tmp_path / "runs.sqlite"
+def test_run_stores_every_evaluation_once_and_rerun_adds_nothing(tmp_path, db_url):
+    db = db_url  # a SQLite file, then a PostgreSQL database
     result = lrlbench("run", "--algo", "sac", "--algo", "random", "--orders", "2",
-                      "--db", str(db), *SMOKE)
+                      "--db", db, *SMOKE, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     jobs = rows(db, "select id, state, attempt from jobs")
     assert len(jobs) == 4 and {s for _, s, _ in jobs} == {"done"}
@@ -74,7 +35,7 @@ def test_run_stores_every_evaluation_once_and_rerun_adds_nothing(tmp_path):
     assert sac_periodic == 2 * k * k  # one mid-task evaluation of every task, per task, per job
     before = rows(db, "select count(*) from evaluations")[0][0]
     again = lrlbench("run", "--algo", "sac", "--algo", "random", "--orders", "2",
-                     "--db", str(db), *SMOKE)
+                     "--db", db, *SMOKE, cwd=tmp_path)
     assert again.returncode == 0 and "0 new job(s)" in again.stdout
     assert "nothing to do" in again.stdout
     assert rows(db, "select count(*) from evaluations")[0][0] == before
@@ -83,21 +44,22 @@ def test_run_stores_every_evaluation_once_and_rerun_adds_nothing(tmp_path):
 
 
 @pytest.mark.slow
-def test_sigkilled_worker_resumes_to_the_identical_p_matrix(tmp_path):
+def test_sigkilled_worker_resumes_to_the_identical_p_matrix(tmp_path, db_url):
     args = ["--algo", "sac", "--preset", "smoke", "--steps-per-task", "640", "--workers", "1",
             "--lease-seconds", "2"]
     reference = tmp_path / "reference.sqlite"
     assert lrlbench("run", *args, "--db", str(reference)).returncode == 0
 
-    db = tmp_path / "killed.sqlite"
-    proc = subprocess.Popen([sys.executable, "-m", "lrlbench", "run", *args, "--db", str(db)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    db = db_url  # a SQLite file, then a PostgreSQL database
+    proc = subprocess.Popen([sys.executable, "-m", "lrlbench", "run", *args, "--db", db],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=tmp_path)
     worker_pid, deadline = None, time.time() + 120
     while time.time() < deadline:
         try:
             found = rows(db, "select worker, step from jobs where checkpoint is not null "
                              "and state='running'")
-        except sqlite3.OperationalError:
+        except Exception:  # no tables yet
             found = []
         if found and found[0][1] >= 300:
             worker_pid = int(found[0][0].rsplit(":", 1)[1])
@@ -109,7 +71,8 @@ def test_sigkilled_worker_resumes_to_the_identical_p_matrix(tmp_path):
     state = rows(db, "select state, step from jobs")[0]
     assert state[0] == "running" and 0 < state[1] < 2 * 640  # killed mid-run
 
-    resumed = lrlbench("resume", "--db", str(db), "--workers", "1", "--lease-seconds", "2")
+    resumed = lrlbench("resume", "--db", db, "--workers", "1", "--lease-seconds", "2",
+                       cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr
     assert rows(db, "select state, attempt from jobs") == [("done", 2)]
     (key, p), = final_matrices(db).items()
@@ -135,7 +98,7 @@ def test_four_workers_share_one_sqlite_file(tmp_path):
 
 def test_ctrl_c_checkpoints_and_resume_finishes(tmp_path):
     db = tmp_path / "runs.sqlite"
-    code, out = interrupted_run(db, "--steps-per-task", "3000")
+    code, out = interrupted_run(db, "--workers", "1", "--steps-per-task", "3000")
     assert code == 130
     assert "lrlbench resume --experiment" in out
     state, checkpoint = rows(db, "select state, checkpoint from jobs")[0]
@@ -189,7 +152,7 @@ def test_resume_errors(tmp_path):
 @pytest.mark.slow
 def test_corrupted_checkpoint_is_refused_and_left_alone(tmp_path):
     db = tmp_path / "runs.sqlite"
-    interrupted_run(db, "--steps-per-task", "2000")
+    interrupted_run(db, "--workers", "1", "--steps-per-task", "2000")
     (checkpoint,), = rows(db, "select checkpoint from jobs")
     Path(checkpoint).write_bytes(b"garbage")
     before = rows(db, "select * from evaluations")
@@ -220,7 +183,7 @@ def test_resume_refuses_a_changed_suite_unless_forced(tmp_path):
     shipped = (Path(__file__).parents[1] / "tasks" / "dclaw10.toml").read_text()
     suite.write_text(shipped)
     db = tmp_path / "runs.sqlite"
-    interrupted_run(db, "--steps-per-task", "4000", "--suite", str(suite))
+    interrupted_run(db, "--workers", "1", "--steps-per-task", "4000", "--suite", str(suite))
     suite.write_text(shipped.replace("bonus_big = 50.0", "bonus_big = 40.0"))
     before = rows(db, "select * from evaluations")
     refused = lrlbench("resume", "--db", str(db))

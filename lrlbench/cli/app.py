@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import typer
 
-from lrlbench.cli import report, run, tasks, train
+from lrlbench.cli import db, report, run, tasks, train
 from lrlbench.cli.common import UserError, console_err
 
 app = typer.Typer(
@@ -16,6 +16,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 app.add_typer(tasks.app, name="tasks")
+app.add_typer(db.app, name="db")
 app.command("train")(train.train)
 app.command("run")(run.run)
 app.command("resume")(run.resume)

@@ -4,6 +4,9 @@ every evaluation in the results database, exact resume after any crash."""
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
@@ -16,6 +19,7 @@ from lrlbench.cli.common import SuiteOption, UserError, console, load_suite_or_f
 if TYPE_CHECKING:
     from lrlbench.db.store import Store
     from lrlbench.runner.experiment import Protocol
+    from lrlbench.runner.ray_executor import RayCluster
 
 DEFAULT_DB = "runs.sqlite"
 
@@ -27,18 +31,31 @@ WorkersOption = Annotated[int | None, typer.Option(
     help="Worker processes (default: the number of cores).")]
 LeaseOption = Annotated[float, typer.Option(
     help="Seconds a job's lease lasts without a heartbeat before another worker may take it.")]
+ExecutorOption = Annotated[str, typer.Option(
+    help="local: worker processes on this machine; ray: one Ray task per job.")]
+RayAddressOption = Annotated[str | None, typer.Option(
+    help="Ray cluster to join: auto or HOST:PORT (default: start Ray on this machine).")]
+CpusPerJobOption = Annotated[int, typer.Option(help="CPU cores (torch threads) per job.")]
+CheckpointDirOption = Annotated[Path | None, typer.Option(
+    "--checkpoint-dir", help="Folder for checkpoints (default: beside a SQLite file, else "
+    "./lrlbench-checkpoints); on a cluster, a shared filesystem every node mounts at one path.",
+    file_okay=False)]
+EXECUTORS = ("local", "ray")
 
 
 def db_url(db: str) -> str:
     return db if "://" in db else f"sqlite:///{db}"
 
 
-def checkpoint_dir(url: str, experiment: str) -> Path:
-    """Checkpoints live in a folder beside a SQLite database, else in the working directory."""
+def checkpoint_dir(url: str, experiment: str, root: Path | None = None) -> Path:
+    """Checkpoints live in `root`, else in a folder beside a SQLite database, else in the
+    working directory; one subfolder per experiment, as an absolute path (jobs store it)."""
+    if root is not None:
+        return (root / experiment).resolve()
     if url.startswith("sqlite:///"):
         db_path = Path(url.removeprefix("sqlite:///"))
-        return db_path.with_name(db_path.name + ".checkpoints") / experiment
-    return Path("lrlbench-checkpoints") / experiment
+        return (db_path.with_name(db_path.name + ".checkpoints") / experiment).resolve()
+    return (Path("lrlbench-checkpoints") / experiment).resolve()
 
 
 def open_store(url: str) -> Store:
@@ -76,6 +93,10 @@ def run(
     force: Annotated[bool, typer.Option(help="Accept a changed config for an existing "
                                         "experiment.")] = False,
     suite: SuiteOption = None,
+    executor: ExecutorOption = "local",
+    ray_address: RayAddressOption = None,
+    cpus_per_job: CpusPerJobOption = 1,
+    checkpoints: CheckpointDirOption = None,
 ) -> None:
     """Run (method × order × seed) jobs; running the same command again adds nothing."""
     from lrlbench.runner.experiment import (
@@ -88,6 +109,7 @@ def run(
         resolve_orders,
     )
 
+    launch = Launch.check(executor, ray_address, cpus_per_job, workers, checkpoints)
     s = load_suite_or_fail(suite)
     presets = load_presets()
     if preset not in presets:
@@ -106,13 +128,14 @@ def run(
     except ExperimentError as e:
         raise UserError(str(e)) from None
     url = db_url(db)
-    store = open_store(url)
-    name = experiment or f"{preset}-{protocol.config_hash()[:8]}"
-    exp_id = _experiment(store, name, protocol, force)
-    added = store.add_jobs(exp_id, grid.jobs())
-    console.print(f"experiment [bold]{name}[/] in {url}: {added} new job(s), "
-                  f"{len(grid.jobs())} in this grid", highlight=False)
-    _execute(store, url, exp_id, name, protocol, workers)
+    with launch.connect(url) as cluster:
+        store = open_store(url)
+        name = experiment or f"{preset}-{protocol.config_hash()[:8]}"
+        exp_id = _experiment(store, name, protocol, force)
+        added = store.add_jobs(exp_id, grid.jobs())
+        console.print(f"experiment [bold]{name}[/] in {store.display_url}: {added} new job(s), "
+                      f"{len(grid.jobs())} in this grid", highlight=False)
+        _execute(store, url, exp_id, name, protocol, launch, cluster)
 
 
 def resume(
@@ -123,6 +146,10 @@ def resume(
     lease_seconds: LeaseOption = 120.0,
     force: Annotated[bool, typer.Option(help="Resume although the suite file changed.")]
     = False,
+    executor: ExecutorOption = "local",
+    ray_address: RayAddressOption = None,
+    cpus_per_job: CpusPerJobOption = 1,
+    checkpoints: CheckpointDirOption = None,
 ) -> None:
     """Continue every unfinished job of an experiment from its last checkpoint."""
     import dataclasses
@@ -130,6 +157,7 @@ def resume(
     from lrlbench.runner.checkpoint import CheckpointError, load
     from lrlbench.runner.experiment import Protocol
 
+    launch = Launch.check(executor, ray_address, cpus_per_job, workers, checkpoints)
     url = db_url(db)
     store = open_store(url)
     name, exp_id = _named_experiment(store, url, experiment)
@@ -151,7 +179,8 @@ def resume(
                 load(Path(job.checkpoint))
             except CheckpointError as e:
                 raise UserError(str(e)) from None
-    _execute(store, url, exp_id, name, protocol, workers)
+    with launch.connect(url) as cluster:
+        _execute(store, url, exp_id, name, protocol, launch, cluster)
 
 
 def _named_experiment(store: Store, url: str, experiment: str | None) -> tuple[str, int]:
@@ -178,24 +207,76 @@ def _experiment(store: Store, name: str, protocol: Protocol, force: bool) -> int
                         "--experiment name") from None
 
 
-def _execute(store: Store, url: str, exp_id: int, name: str, protocol: Protocol,
-             workers: int | None) -> None:
-    from lrlbench.runner.executor import run_local
+@dataclass(frozen=True)
+class Launch:
+    """How to run the jobs: which executor, where, how many at once, with how many cores."""
 
-    n = workers or os.cpu_count() or 1
-    if n <= 0:
-        raise UserError(f"--workers must be > 0, got {n}")
+    executor: str
+    ray_address: str | None
+    cpus_per_job: int
+    workers: int | None
+    checkpoints: Path | None
+
+    @classmethod
+    def check(cls, executor: str, ray_address: str | None, cpus_per_job: int,
+              workers: int | None, checkpoints: Path | None) -> Launch:
+        if executor not in EXECUTORS:
+            raise UserError(f"unknown executor {executor!r}; valid: {', '.join(EXECUTORS)}")
+        if ray_address is not None and executor != "ray":
+            raise UserError("--ray-address needs --executor ray")
+        if cpus_per_job <= 0:
+            raise UserError(f"--cpus-per-job must be > 0, got {cpus_per_job}")
+        if workers is not None and workers <= 0:
+            raise UserError(f"--workers must be > 0, got {workers}")
+        if workers is not None and ray_address is not None:
+            raise UserError("--workers applies to a local Ray instance or pool; a Ray cluster "
+                            "(--ray-address) runs as many jobs as it has CPUs")
+        return cls(executor, ray_address, cpus_per_job, workers, checkpoints)
+
+    @property
+    def n_workers(self) -> int:
+        return self.workers or max(1, (os.cpu_count() or 1) // self.cpus_per_job)
+
+    @contextmanager
+    def connect(self, url: str) -> Iterator[RayCluster | None]:
+        """The Ray cluster to run on (refused here, before anything is written, if it cannot
+        reach the database), or None for the local pool."""
+        if self.executor != "ray":
+            yield None
+            return
+        from lrlbench.runner.ray_executor import RayCluster, RayExecutorError
+
+        try:
+            cluster = RayCluster(url, self.ray_address, None if self.ray_address
+                                 else self.n_workers * self.cpus_per_job)
+        except RayExecutorError as e:
+            raise UserError(str(e)) from None
+        with cluster:
+            yield cluster
+
+
+def _execute(store: Store, url: str, exp_id: int, name: str, protocol: Protocol,
+             launch: Launch, cluster: RayCluster | None) -> None:
     unfinished = [j for j in store.jobs(exp_id) if j.state in ("pending", "running")]
     if not unfinished:
         console.print("nothing to do: every job of this experiment has finished")
         _summary(store, exp_id)
         return
-    outcome = run_local(url, exp_id, protocol, checkpoint_dir(url, name),
-                        min(n, len(unfinished)), console)
+    checkpoints = checkpoint_dir(url, name, launch.checkpoints)
+    if cluster is None:
+        from lrlbench.runner.executor import run_local
+
+        outcome = run_local(url, exp_id, protocol, checkpoints,
+                            min(launch.n_workers, len(unfinished)), console,
+                            threads=launch.cpus_per_job)
+    else:
+        outcome = cluster.run(url, exp_id, protocol, checkpoints, [j.id for j in unfinished],
+                              console, cpus_per_job=launch.cpus_per_job)
     _summary(store, exp_id)
     if outcome == "interrupted":
         console.print(f"[yellow]stopped; continue with:[/] lrlbench resume --experiment {name}"
-                      + ("" if url == db_url(DEFAULT_DB) else f" --db {url}"), highlight=False)
+                      + ("" if url == db_url(DEFAULT_DB) else f" --db {store.display_url}"),
+                      highlight=False)
         raise typer.Exit(130)
 
 

@@ -24,12 +24,14 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
-SCHEMA_VERSION = 1
+# Bump with every migration in lrlbench/db/migrations/versions (revision "000N" is schema N).
+SCHEMA_VERSION = 2
 
 # The natural keys; the stores' on-conflict clauses name the same columns.
 JOB_KEY = ("experiment_id", "method", "order_id", "seed")
 EVALUATION_KEY = ("job_id", "kind", "trained_task_index", "global_step", "eval_task_index")
 TRAIN_LOG_KEY = ("job_id", "global_step")
+ATTEMPT_KEY = ("job_id", "attempt")
 
 
 class JobState(StrEnum):
@@ -151,3 +153,18 @@ class TrainLog(Base):
     global_step: Mapped[int]
     task_index: Mapped[int]
     metrics_json: Mapped[str] = mapped_column(Text)
+
+
+class Attempt(Base):
+    """One claim of a job (schema 2): who ran which attempt and when, so a job that moved
+    between workers or cluster nodes (a crash, a Ray retry, a resume) shows its history."""
+
+    __tablename__ = "attempts"
+    __table_args__ = (UniqueConstraint(*ATTEMPT_KEY, name="uq_attempts_key"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id"))
+    attempt: Mapped[int]
+    worker: Mapped[str] = mapped_column(String(255))
+    claimed_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    checkpoint: Mapped[str | None] = mapped_column(Text)  # what it resumed from; None: start

@@ -10,10 +10,14 @@ Idempotence. Evaluation and train-log rows are inserted with "on conflict do not
 their natural keys, so a batch replayed after a crash (or by the attempt that resumes from a
 checkpoint) is stored once; the first copy of a row wins.
 
-Clock. Leases compare against the Store's clock (`datetime.now(UTC)` unless a test passes its
-own), not the database's, because "now + n seconds" has no portable SQL spelling. Processes on one
-SQLite file share the host clock; with PostgreSQL across hosts keep clocks NTP-synchronised
-(skew ≪ lease).
+Clock. On PostgreSQL, leases and timestamps use the database's clock (`now()` in UTC), so
+workers on many hosts agree on when a lease runs out whatever their own clocks say. On SQLite
+(one host) the Store's clock is the host's UTC clock. A test may pass its own clock, which then
+decides "now" on either backend.
+
+Schema. Alembic migrations (`lrlbench.db.migrate`) create and upgrade the schema, each inside
+one locked transaction (BEGIN IMMEDIATE on SQLite, an advisory lock on PostgreSQL), so
+concurrent first runs create it once and a failed upgrade leaves the database as it was.
 
 SQLite. WAL, busy_timeout 30 s, foreign keys on, and write transactions begun IMMEDIATE (the
 write lock is taken at BEGIN and waited for): a deferred transaction that reads and then writes
@@ -30,7 +34,8 @@ import platform
 import socket
 import sqlite3
 import subprocess
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime, timedelta
 from importlib import metadata
@@ -42,15 +47,18 @@ import numpy as np
 from sqlalchemy import (
     ColumnElement,
     Connection,
+    DateTime,
     Engine,
     Insert,
     and_,
     create_engine,
     event,
     func,
+    insert,
     inspect,
     or_,
     select,
+    text,
     update,
 )
 from sqlalchemy import exc as sa_exc
@@ -59,11 +67,13 @@ from sqlalchemy.engine import Row, make_url
 from sqlalchemy.pool import NullPool
 
 import lrlbench
+from lrlbench.db import migrate
 from lrlbench.db.models import (
     EVALUATION_KEY,
     JOB_KEY,
     SCHEMA_VERSION,
     TRAIN_LOG_KEY,
+    Attempt,
     Base,
     EvalKind,
     Evaluation,
@@ -79,6 +89,8 @@ SQLITE_MIN_VERSION = (3, 35)  # UPDATE … RETURNING
 _READ_ONLY = "lrlbench_read_only"  # execution option: begin with a plain (deferred) BEGIN
 _INSERTS = {"sqlite": sqlite.insert, "postgresql": postgresql.insert}
 _VERSIONED_PACKAGES = ("lrlbench", "torch", "numpy", "mujoco", "dm-control", "sqlalchemy")
+_SCHEMA_LOCK = 7_240_518_011  # PostgreSQL advisory-lock key serialising schema changes
+SQLNow = datetime | ColumnElement[datetime]
 
 
 class StoreError(Exception):
@@ -176,6 +188,14 @@ class JobRow:
 
 
 @dataclass(frozen=True)
+class AttemptRow:
+    attempt: int
+    worker: str
+    claimed_at: datetime
+    checkpoint: str | None  # what the attempt resumed from; None: from the start
+
+
+@dataclass(frozen=True)
 class Provenance:
     """Where an experiment was created: code revision, package versions, host."""
 
@@ -219,13 +239,16 @@ class Store:
     """
 
     def __init__(self, url: str, *, clock: Callable[[], datetime] | None = None) -> None:
-        self.url = url
-        self._clock = clock or _utcnow
+        self._clock = clock
         try:
             parsed = make_url(url)
         except sa_exc.ArgumentError:
             raise DatabaseError(f"{url!r} is not a database URL "
                                 f"(e.g. sqlite:///runs.sqlite)") from None
+        if parsed.drivername == "postgresql":  # SQLAlchemy would pick psycopg2; ours is psycopg 3
+            parsed = parsed.set(drivername="postgresql+psycopg")
+        self.url = parsed.render_as_string(hide_password=False)
+        url = parsed.render_as_string(hide_password=True)
         if parsed.get_backend_name() not in _INSERTS:
             raise DatabaseError(f"{url}: unsupported database {parsed.get_backend_name()!r} "
                                 f"(lrlbench supports sqlite and postgresql)")
@@ -238,12 +261,16 @@ class Store:
             if self._path is not None:
                 _check_sqlite_place(url, self._path)
         try:
-            self._engine = create_engine(parsed)
+            # pre_ping: a worker holding a connection for days survives a server restart.
+            self._engine = create_engine(parsed, pool_pre_ping=parsed.drivername != "sqlite")
         except ImportError as e:
-            raise DatabaseError(f"{url}: database driver not installed ({e})") from None
+            hint = " (pip install 'lrlbench[postgres]')" if "postgres" in url else ""
+            raise DatabaseError(f"{url}: database driver not installed ({e}){hint}") from None
         self._insert = _INSERTS[self._engine.dialect.name]
-        if self._engine.dialect.name == "sqlite":
+        self.backend = self._engine.dialect.name
+        if self.backend == "sqlite":
             _configure_sqlite(self._engine)
+            self._clock = self._clock or _utcnow
         self._reader = self._engine.execution_options(**{_READ_ONLY: True})
         self._schema_version()  # refuse a foreign or unreadable database now, read-only
 
@@ -254,25 +281,110 @@ class Store:
     # -- schema -----------------------------------------------------------------------------
 
     def init_schema(self) -> None:
-        """Create the tables and meta rows of an empty database; no-op on a current one.
+        """Create the schema in an empty database; no-op on a current one.
 
-        A database of another schema version is refused before anything is written.
+        A database of another schema version is refused before anything is written: a newer
+        one needs a newer lrlbench, an older one `lrlbench db upgrade`.
         """
         found = self._schema_version()
         if found == SCHEMA_VERSION:
             return
-        if found is not None and found > SCHEMA_VERSION:
-            raise DatabaseError(f"{self.url} was written by a newer lrlbench (schema {found}; "
-                                f"this one reads up to {SCHEMA_VERSION}); upgrade lrlbench")
         if found is not None:
-            raise DatabaseError(f"{self.url} has schema {found}, older than this lrlbench's "
-                                f"{SCHEMA_VERSION}; run `lrlbench db upgrade`")
+            raise self._version_error(found)
+        with self._schema_transaction() as conn:
+            if _version_in(conn) is None:  # another process may have created it meanwhile
+                migrate.upgrade(conn)
+                conn.execute(self._insert(Meta).values(
+                    key="lrlbench_version", value=lrlbench.__version__,
+                ).on_conflict_do_nothing(index_elements=["key"]))
+
+    def check_version(self) -> None:
+        """Refuse (DatabaseError) a database of another schema; an empty one passes."""
+        found = self._schema_version()
+        if found is not None and found != SCHEMA_VERSION:
+            raise self._version_error(found)
+
+    def upgrade(self) -> tuple[int | None, int]:
+        """Migrate to this lrlbench's schema in one transaction; returns (before, after).
+
+        An SQLite file is first copied to `<file>.schema<N>.bak` (SQLite's online backup), so
+        a researcher keeps the old file whatever happens. A newer schema is refused.
+        """
+        found = self._schema_version()
+        if found is not None and found > SCHEMA_VERSION:
+            raise self._version_error(found)
+        if found == SCHEMA_VERSION:
+            return found, found
+        if found is not None and self._path is not None:
+            backup = self._path.with_name(f"{self._path.name}.schema{found}.bak")
+            with sqlite3.connect(self._path) as src, sqlite3.connect(backup) as dst:
+                src.backup(dst)
+        with self._schema_transaction() as conn:
+            migrate.upgrade(conn)
+            conn.execute(self._insert(Meta).values(
+                key="lrlbench_version", value=lrlbench.__version__,
+            ).on_conflict_do_nothing(index_elements=["key"]))
+        return found, SCHEMA_VERSION
+
+    def info(self) -> dict[str, str]:
+        """What `lrlbench db info` prints: where, which server, which schema, which versions."""
+        found = self._schema_version()
+        server, revision, experiments, created_by = sqlite3.sqlite_version, None, 0, None
+        if self.backend == "postgresql" or found is not None:  # never create a missing file
+            with self._reader.begin() as conn:
+                if self.backend == "postgresql":
+                    server = conn.scalar(text("SHOW server_version"))
+                if found is not None:
+                    revision = migrate.current_revision(conn)
+                    experiments = conn.scalar(select(func.count()).select_from(Experiment))
+                    created_by = conn.scalar(select(Meta.value)
+                                             .where(Meta.key == "lrlbench_version"))
+        if found is None:
+            state = "empty (created on first run)"
+        elif found == SCHEMA_VERSION:
+            state = "current"
+        elif found < SCHEMA_VERSION:
+            state = f"older: run `lrlbench db upgrade --db {self.display_url}`"
+        else:
+            state = "newer than this lrlbench: upgrade lrlbench"
+        driver = self._engine.dialect.driver
+        info = {
+            "database": self.display_url,
+            "backend": f"{self.backend} {server}",
+            "driver": "sqlite3 (Python's)" if driver == "pysqlite" else
+                      f"{driver} {_version_of(driver)}",
+            "schema": "none" if found is None else str(found),
+            "schema of this lrlbench": str(SCHEMA_VERSION),
+            "state": state,
+            "alembic revision": f"{revision or 'none'} (head {migrate.head_revision()})",
+            "created by lrlbench": created_by or "-",
+            "experiments": str(experiments),
+        }
+        for package in ("lrlbench", "sqlalchemy", "alembic", "ray"):
+            info[package] = _version_of(package)
+        return info
+
+    @property
+    def display_url(self) -> str:
+        """The URL with any password masked, fit for logs and messages."""
+        return make_url(self.url).render_as_string(hide_password=True)
+
+    def _version_error(self, found: int) -> DatabaseError:
+        if found > SCHEMA_VERSION:
+            return DatabaseError(f"{self.display_url} was written by a newer lrlbench (schema "
+                                 f"{found}; this one reads up to {SCHEMA_VERSION}); upgrade "
+                                 f"lrlbench")
+        return DatabaseError(f"{self.display_url} has schema {found}, older than this "
+                             f"lrlbench's {SCHEMA_VERSION}; back it up, then run `lrlbench db "
+                             f"upgrade --db {self.display_url}`")
+
+    @contextmanager
+    def _schema_transaction(self) -> Iterator[Connection]:
+        """A write transaction that only one process at a time may hold for schema changes."""
         with self._engine.begin() as conn:
-            Base.metadata.create_all(conn)
-            conn.execute(self._insert(Meta).values([
-                {"key": "schema_version", "value": str(SCHEMA_VERSION)},
-                {"key": "lrlbench_version", "value": lrlbench.__version__},
-            ]).on_conflict_do_nothing(index_elements=["key"]))
+            if self.backend == "postgresql":
+                conn.execute(select(func.pg_advisory_xact_lock(_SCHEMA_LOCK)))
+            yield conn
 
     def _schema_version(self) -> int | None:
         """`meta.schema_version`, or None for an empty database. SQLite files are read through a
@@ -280,25 +392,38 @@ class Store:
         if self._path is not None and not self._path.exists():
             return None
         engine = self._reader if self._path is None else _read_only_sqlite(self._path)
-        what = f"{self._path} is not a readable SQLite database" if self._path else "cannot read"
+        what = (f"{self._path} is not a readable SQLite database" if self._path
+                else "cannot connect or read")
+        url = self.display_url
         try:
             with engine.connect() as conn:
                 tables = set(inspect(conn).get_table_names())
                 if not tables:
                     return None
                 if Meta.__tablename__ not in tables:
-                    raise DatabaseError(f"{self.url}: not an lrlbench database (it has tables "
+                    raise DatabaseError(f"{url}: not an lrlbench database (it has tables "
                                         f"{', '.join(sorted(tables))} but no meta table)")
-                value = conn.scalar(select(Meta.value).where(Meta.key == "schema_version"))
+                value = _version_text(conn)
         except sa_exc.DBAPIError as e:
-            raise DatabaseError(f"{self.url}: {what} ({_one_line(e.orig)})") from None
+            raise DatabaseError(f"{url}: {what} ({_one_line(e.orig)})") from None
         finally:
             if engine is not self._reader:
                 engine.dispose()
         if value is None or not value.isdigit():
-            raise DatabaseError(f"{self.url}: meta table has no valid schema_version "
+            raise DatabaseError(f"{url}: meta table has no valid schema_version "
                                 f"(found {value!r})")
         return int(value)
+
+    def _now(self) -> SQLNow:
+        """"Now" for a write: the Store's clock where it has one, else the database's (UTC)."""
+        if self._clock is not None:
+            return self._clock()
+        return func.timezone("UTC", func.now(), type_=DateTime)
+
+    def _later(self, now: SQLNow, seconds: float) -> SQLNow:
+        if isinstance(now, datetime):
+            return now + timedelta(seconds=seconds)
+        return now + func.make_interval(0, 0, 0, 0, 0, 0, seconds)
 
     # -- experiments --------------------------------------------------------------------------
 
@@ -320,7 +445,7 @@ class Store:
             conn.execute(self._insert(Experiment).values(
                 name=name, config_json=config_json, config_hash=config_hash, git_sha=prov.git_sha,
                 dirty=prov.dirty, versions_json=json.dumps(prov.versions, sort_keys=True),
-                host=prov.host, created_at=self._clock(),
+                host=prov.host, created_at=self._now(),
             ).on_conflict_do_nothing(index_elements=["name"]))
             row = conn.execute(select(Experiment.id, Experiment.config_json, Experiment.config_hash)
                                .where(Experiment.name == name)).one()
@@ -386,50 +511,56 @@ class Store:
         with self._engine.begin() as conn:
             return len(conn.execute(stmt, rows).all())
 
-    def claim_job(self, experiment_id: int, worker: str, lease_seconds: float
-                  ) -> ClaimedJob | None:
-        """Take the first job (by id) that is pending or whose lease expired, in one statement.
+    def claim_job(self, experiment_id: int, worker: str, lease_seconds: float, *,
+                  job_id: int | None = None) -> ClaimedJob | None:
+        """Take the first job (by id; or job `job_id` only) that is pending or whose lease
+        expired, in one statement, and record the attempt in the same transaction.
 
         The subquery picks a candidate, and the outer WHERE re-checks it, so two workers can
         never both take a job: SQLite serialises writers (BEGIN IMMEDIATE); PostgreSQL locks
-        the row and lets other workers skip it (FOR UPDATE SKIP LOCKED).
+        the row and lets other workers skip it (SELECT … FOR UPDATE SKIP LOCKED).
         """
-        now = self._clock()
+        now = self._now()
         claimable = and_(Job.experiment_id == experiment_id,
                          or_(Job.state == JobState.PENDING,
                              and_(Job.state == JobState.RUNNING, Job.lease_expires_at < now)))
+        if job_id is not None:
+            claimable = and_(claimable, Job.id == job_id)
         candidate = (select(Job.id).where(claimable).order_by(Job.id).limit(1)
                      .with_for_update(skip_locked=True).scalar_subquery())
         stmt = (update(Job).where(Job.id == candidate, claimable)
                 .values(state=JobState.RUNNING, worker=worker, attempt=Job.attempt + 1,
-                        lease_expires_at=now + timedelta(seconds=lease_seconds),
+                        lease_expires_at=self._later(now, lease_seconds),
                         heartbeat_at=now, started_at=now, finished_at=None, error=None)
                 .returning(Job.id, Job.method, Job.order_id, Job.order_json, Job.seed,
                            Job.attempt, Job.checkpoint))
         with self._engine.begin() as conn:
             row = conn.execute(stmt).one_or_none()
-        if row is None:
-            return None
+            if row is None:
+                return None
+            conn.execute(insert(Attempt).values(job_id=row.id, attempt=row.attempt,
+                                                worker=worker, claimed_at=now,
+                                                checkpoint=row.checkpoint))
         return ClaimedJob(row.id, row.method, row.order_id, tuple(json.loads(row.order_json)),
                           row.seed, row.attempt, row.checkpoint)
 
     def heartbeat(self, job_id: int, attempt: int, *, task_index: int, step: int,
                   steps_per_s: float, lease_seconds: float) -> bool:
         """Extend the lease and record progress; False: the job was taken over, stop writing."""
-        now = self._clock()
+        now = self._now()
         return self._fenced_update(job_id, attempt, heartbeat_at=now,
-                                   lease_expires_at=now + timedelta(seconds=lease_seconds),
+                                   lease_expires_at=self._later(now, lease_seconds),
                                    task_index=task_index, step=step, steps_per_s=steps_per_s)
 
     def set_checkpoint(self, job_id: int, attempt: int, path: str | Path) -> bool:
         return self._fenced_update(job_id, attempt, checkpoint=str(path),
-                                   heartbeat_at=self._clock())
+                                   heartbeat_at=self._now())
 
     def finish_job(self, job_id: int, attempt: int, *, error: str | None = None) -> bool:
         """Mark the job done, or failed with `error` (message and traceback)."""
         return self._fenced_update(
             job_id, attempt, state=JobState.DONE if error is None else JobState.FAILED,
-            error=error, finished_at=self._clock(), lease_expires_at=None)
+            error=error, finished_at=self._now(), lease_expires_at=None)
 
     def release_job(self, job_id: int, attempt: int) -> bool:
         """Put the job back to pending (e.g. on Ctrl-C); its checkpoint stays for the next claim."""
@@ -445,9 +576,10 @@ class Store:
 
     def write_evaluations(self, job_id: int, attempt: int, rows: Sequence[EvalRow]) -> bool:
         """Store one batch in one transaction; False (nothing written) if fenced out."""
-        now = self._clock()
-        values = [{**asdict(r), "job_id": job_id, "created_at": now} for r in rows]
+        now = self._now()
+        values = [{**asdict(r), "job_id": job_id} for r in rows]
         return self._fenced_insert(job_id, attempt, self._insert(Evaluation)
+                                   .values(created_at=now)
                                    .on_conflict_do_nothing(index_elements=list(EVALUATION_KEY)),
                                    values, now)
 
@@ -457,7 +589,7 @@ class Store:
                    "metrics_json": json.dumps(r.metrics, sort_keys=True)} for r in rows]
         return self._fenced_insert(job_id, attempt, self._insert(TrainLog)
                                    .on_conflict_do_nothing(index_elements=list(TRAIN_LOG_KEY)),
-                                   values, self._clock())
+                                   values, self._now())
 
     def _fenced_update(self, job_id: int, attempt: int, **values: Any) -> bool:
         with self._engine.begin() as conn:
@@ -465,7 +597,7 @@ class Store:
                                 ).rowcount == 1
 
     def _fenced_insert(self, job_id: int, attempt: int, stmt: Insert,
-                       values: list[dict[str, Any]], now: datetime) -> bool:
+                       values: list[dict[str, Any]], now: SQLNow) -> bool:
         """Check the job is still ours (touching heartbeat_at locks its row until commit), then
         insert, in one transaction, so a takeover cannot slip between check and write."""
         with self._engine.begin() as conn:
@@ -483,6 +615,21 @@ class Store:
             rows = conn.execute(select(*Job.__table__.c).where(Job.experiment_id == experiment_id)
                                 .order_by(Job.id)).all()
         return [_job_row(r) for r in rows]
+
+    def job(self, job_id: int) -> JobRow:
+        with self._reader.begin() as conn:
+            row = conn.execute(select(*Job.__table__.c).where(Job.id == job_id)).one_or_none()
+        if row is None:
+            raise ValueError(f"no job with id {job_id}")
+        return _job_row(row)
+
+    def attempts(self, job_id: int) -> list[AttemptRow]:
+        """Every claim of the job, oldest first."""
+        with self._reader.begin() as conn:
+            rows = conn.execute(select(Attempt.attempt, Attempt.worker, Attempt.claimed_at,
+                                       Attempt.checkpoint).where(Attempt.job_id == job_id)
+                                .order_by(Attempt.attempt)).all()
+        return [AttemptRow(*r) for r in rows]
 
     def evaluations(self, *, experiment_id: int | None = None, job_id: int | None = None,
                     kind: EvalKind | None = None) -> list[StoredEvaluation]:
@@ -526,6 +673,25 @@ class Store:
                              f"{', '.join(sorted(Base.metadata.tables))}")
         with self._reader.begin() as conn:
             return conn.scalar(select(func.count()).select_from(Base.metadata.tables[table]))
+
+
+def _version_text(conn: Connection) -> str | None:
+    return conn.scalar(select(Meta.value).where(Meta.key == "schema_version"))
+
+
+def _version_in(conn: Connection) -> int | None:
+    """The schema version seen inside a (locked) transaction; None for an empty database."""
+    if Meta.__tablename__ not in inspect(conn).get_table_names():
+        return None
+    value = _version_text(conn)
+    return int(value) if value and value.isdigit() else None
+
+
+def _version_of(package: str) -> str:
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return "not installed"
 
 
 def _held(job_id: int, attempt: int) -> ColumnElement[bool]:

@@ -190,6 +190,7 @@ def open_store(url: str) -> Store:
                               f"(or pass --db)")
     try:
         store = Store(url)
+        store.check_version()
         store.experiment_names()
     except DatabaseError as e:
         raise ReportError(str(e)) from None

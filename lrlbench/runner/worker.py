@@ -163,12 +163,31 @@ def run_job(store: Store, url: str, job: ClaimedJob, protocol: Protocol, checkpo
         stop_heartbeat.set()
 
 
+def run_claimed(store: Store, url: str, job: ClaimedJob, protocol: Protocol,
+                checkpoint_dir: Path, stop: threading.Event) -> str:
+    """Run a claimed job and settle it in the database; returns what became of it:
+    'done', 'failed' (the error and traceback are stored), 'interrupted' (checkpointed, back
+    to pending) or 'lease lost' (another worker owns it now; nothing more was written)."""
+    try:
+        run_job(store, url, job, protocol, checkpoint_dir, stop)
+    except Interrupted:
+        store.release_job(job.id, job.attempt)
+        return "interrupted"
+    except LeaseLost:
+        return "lease lost"
+    except Exception as e:
+        store.finish_job(job.id, job.attempt,
+                         error=f"{type(e).__name__}: {e}\n{traceback.format_exc()}")
+        return "failed"
+    return "done"
+
+
 def worker_main(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: str,
-                poll_s: float = 2.0) -> None:
+                threads: int = 1, poll_s: float = 2.0) -> None:
     """Process entry point: claim and run jobs until none is pending or running elsewhere."""
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -182,13 +201,5 @@ def worker_main(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir
                 stop.wait(poll_s)
                 continue
             return
-        try:
-            run_job(store, url, job, protocol, Path(checkpoint_dir), stop)
-        except Interrupted:
-            store.release_job(job.id, job.attempt)
+        if run_claimed(store, url, job, protocol, Path(checkpoint_dir), stop) == "interrupted":
             return
-        except LeaseLost:
-            continue
-        except Exception as e:
-            store.finish_job(job.id, job.attempt,
-                             error=f"{type(e).__name__}: {e}\n{traceback.format_exc()}")

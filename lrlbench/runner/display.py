@@ -1,0 +1,62 @@
+"""Live progress of an experiment's jobs, read from the database (the single source of truth),
+whichever executor runs them."""
+
+from __future__ import annotations
+
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    Progress,
+    TaskID,
+    TextColumn,
+    TimeRemainingColumn,
+)
+
+from lrlbench.db.store import JobRow
+from lrlbench.runner.experiment import Protocol
+
+
+class JobsDisplay:
+    """One bar per running job and one overall; plain lines when stdout is not a terminal."""
+
+    def __init__(self, console: Console, protocol: Protocol) -> None:
+        self.console, self.protocol = console, protocol
+        self.live = console.is_terminal
+        self.progress = Progress(TextColumn("{task.description}"), BarColumn(),
+                                 TextColumn("{task.fields[info]}"), TimeRemainingColumn(),
+                                 console=console, disable=not self.live)
+        self.overall: TaskID | None = None
+        self.bars: dict[int, TaskID] = {}
+        self.last_state: dict[int, str] = {}
+
+    def __enter__(self) -> JobsDisplay:
+        self.progress.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.progress.__exit__(*exc)
+
+    def update(self, jobs: list[JobRow]) -> None:
+        steps = self.protocol.sac.steps_per_task
+        done = sum(j.state in ("done", "failed") for j in jobs)
+        if self.overall is None:
+            self.overall = self.progress.add_task("all jobs", total=len(jobs), info="")
+        failed = sum(j.state == "failed" for j in jobs)
+        self.progress.update(self.overall, completed=done,
+                             info=f"{done}/{len(jobs)} finished, {failed} failed")
+        for j in jobs:
+            total = steps * len(j.order)
+            if j.state == "running":
+                info = (f"task {min(j.task_index + 1, len(j.order))}/{len(j.order)} "
+                        f"{j.steps_per_s or 0:5.0f} steps/s")
+                if j.id not in self.bars:
+                    self.bars[j.id] = self.progress.add_task(
+                        f"#{j.id} {j.method} {j.order_id} seed {j.seed}", total=total, info=info)
+                self.progress.update(self.bars[j.id], completed=j.step or 0, info=info)
+            elif j.id in self.bars:
+                self.progress.remove_task(self.bars.pop(j.id))
+            if not self.live and self.last_state.get(j.id) != j.state:
+                extra = f": {j.error.splitlines()[0]}" if j.state == "failed" and j.error else ""
+                self.console.print(f"job {j.id} ({j.method}, {j.order_id}, seed {j.seed}) "
+                                   f"{j.state}{extra}", highlight=False)
+            self.last_state[j.id] = j.state

@@ -1,0 +1,137 @@
+"""`lrlbench run --executor ray` on a real local Ray cluster: the same numbers as the local
+pool, a killed Ray worker's job finished exactly once, and a cluster SQLite cannot serve
+refused before anything is written."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import final_matrices, interrupted_run, lrlbench, rows
+
+ray = pytest.importorskip("ray")
+
+SMOKE = ["--preset", "smoke"]
+LONG_JOB = ["--algo", "sac", "--preset", "smoke", "--steps-per-task", "640",
+            "--lease-seconds", "2"]
+EVALUATIONS = ("select kind, trained_task_index, eval_task_index, global_step, mean_return "
+               "from evaluations order by 1, 2, 3, 4")
+
+
+@pytest.fixture(scope="module")
+def ray_address() -> Iterator[str]:
+    """One local Ray cluster with 2 CPUs for the module; `lrlbench run` joins it as a driver."""
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray.get_runtime_context().gcs_address
+    ray.shutdown()
+
+
+def test_ray_run_stores_the_same_p_matrices_as_the_local_pool(tmp_path: Path,
+                                                               ray_address: str) -> None:
+    grid = ["--algo", "sac", "--algo", "er", *SMOKE]
+    local, on_ray = tmp_path / "local.sqlite", tmp_path / "ray.sqlite"
+    result = lrlbench("run", *grid, "--workers", "2", "--db", str(local))
+    assert result.returncode == 0, result.stderr
+    result = lrlbench("run", *grid, "--executor", "ray", "--ray-address", ray_address,
+                      "--db", str(on_ray))
+    assert result.returncode == 0, result.stderr
+    assert rows(on_ray, "select method, state, attempt from jobs order by method") == [
+        ("er", "done", 1), ("sac", "done", 1)]
+    expected, got = final_matrices(local), final_matrices(on_ray)
+    assert expected.keys() == got.keys()
+    for key in expected:
+        np.testing.assert_array_equal(got[key], expected[key])
+    assert rows(on_ray, EVALUATIONS) == rows(local, EVALUATIONS)
+    again = lrlbench("run", *grid, "--executor", "ray", "--ray-address", ray_address,
+                     "--db", str(on_ray))
+    assert again.returncode == 0 and "nothing to do" in again.stdout
+
+
+def test_killed_ray_worker_job_finishes_once_with_the_same_numbers(tmp_path: Path,
+                                                                    ray_address: str) -> None:
+    reference = tmp_path / "reference.sqlite"
+    assert lrlbench("run", *LONG_JOB, "--workers", "1", "--db", str(reference)).returncode == 0
+
+    db = tmp_path / "ray.sqlite"
+    driver = subprocess.Popen([sys.executable, "-m", "lrlbench", "run", *LONG_JOB,
+                               "--executor", "ray", "--ray-address", ray_address,
+                               "--db", str(db)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    worker_pid, deadline = None, time.time() + 180
+    while time.time() < deadline and driver.poll() is None:
+        try:
+            found = rows(db, "select worker, step from jobs where checkpoint is not null "
+                             "and state='running'")
+        except Exception:  # the file or its tables do not exist yet
+            found = []
+        if found and found[0][1] >= 300:
+            worker_pid = int(found[0][0].rsplit(":", 1)[1])
+            break
+        time.sleep(0.1)
+    assert worker_pid is not None, "the job never reached a mid-task checkpoint"
+    os.kill(worker_pid, signal.SIGKILL)  # the Ray worker process running the job
+    _, err = driver.communicate(timeout=240)
+    assert driver.returncode == 0, err
+
+    assert rows(db, "select state, attempt from jobs") == [("done", 2)]
+    attempts = rows(db, "select attempt, worker, checkpoint is not null from attempts "
+                        "order by attempt")
+    assert [(a, resumed) for a, _, resumed in attempts] == [(1, 0), (2, 1)]
+    assert attempts[0][1] != attempts[1][1]  # Ray retried the task in a new worker process
+    (key, p), = final_matrices(db).items()
+    np.testing.assert_array_equal(p, final_matrices(reference)[key])
+    assert rows(db, EVALUATIONS) == rows(reference, EVALUATIONS)  # each row once, same values
+
+
+MULTI_NODE = textwrap.dedent("""
+    import sys
+    from ray.cluster_utils import Cluster
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1,
+                                                           "include_dashboard": False})
+    cluster.add_node(num_cpus=1)
+    cluster.wait_for_nodes()
+    print(cluster.address, flush=True)
+    sys.stdin.read()  # until the test closes stdin
+    cluster.shutdown()
+""")
+
+
+def test_sqlite_refused_on_a_multi_node_cluster_before_anything_is_written(tmp_path: Path
+                                                                           ) -> None:
+    cluster = subprocess.Popen([sys.executable, "-c", MULTI_NODE], stdin=subprocess.PIPE,
+                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert cluster.stdout is not None
+        address = cluster.stdout.readline().strip()
+        assert address, "the two-node cluster did not start"
+        db = tmp_path / "runs.sqlite"
+        result = lrlbench("run", "--algo", "sac", *SMOKE, "--executor", "ray",
+                          "--ray-address", address, "--db", str(db))
+        assert result.returncode == 2
+        message = result.stderr.strip().splitlines()[-1]
+        assert "has 2 nodes" in message and "use PostgreSQL" in message
+        assert not db.exists()
+    finally:
+        cluster.communicate("", timeout=120)
+
+
+def test_ctrl_c_of_the_ray_driver_checkpoints_and_resume_finishes(tmp_path: Path,
+                                                                  ray_address: str) -> None:
+    db = tmp_path / "runs.sqlite"
+    ray_args = ["--executor", "ray", "--ray-address", ray_address]
+    code, out = interrupted_run(db, *ray_args, "--steps-per-task", "3000")
+    assert code == 130 and "lrlbench resume --experiment" in out
+    state, checkpoint = rows(db, "select state, checkpoint from jobs")[0]
+    assert state == "pending" and checkpoint and Path(checkpoint).exists()
+    resumed = lrlbench("resume", "--db", str(db), *ray_args)
+    assert resumed.returncode == 0, resumed.stderr
+    assert rows(db, "select state, attempt from jobs") == [("done", 2)]
+    assert rows(db, "select count(*) from evaluations where kind='final'") == [(4,)]
