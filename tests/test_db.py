@@ -358,6 +358,26 @@ def test_expired_lease_reclaimed_and_zombie_fenced(db_url: str, store: Store) ->
     b.close()
 
 
+def test_claim_of_one_named_job(db_url: str, store: Store) -> None:
+    """What a Ray task does: claim its own job only, and only once its last lease ran out."""
+    eid = store.get_or_create_experiment("e", {}, provenance=PROV)
+    store.add_jobs(eid, specs(3))
+    clock = Clock()
+    s = Store(db_url, clock=clock)
+    third = s.claim_job(eid, "task-3", LEASE, job_id=3)
+    assert third is not None and (third.id, third.seed, third.attempt) == (3, 2, 1)
+    assert s.claim_job(eid, "retry-of-task-3", LEASE, job_id=3) is None  # lease holds
+    assert [j.state for j in store.jobs(eid)] == [JobState.PENDING, JobState.PENDING,
+                                                  JobState.RUNNING]
+    clock.now += timedelta(seconds=LEASE + 1)
+    retry = s.claim_job(eid, "retry-of-task-3", LEASE, job_id=3)
+    assert retry is not None and (retry.id, retry.attempt) == (3, 2)
+    assert s.finish_job(retry.id, retry.attempt)
+    assert s.claim_job(eid, "late", LEASE, job_id=3) is None  # done stays done
+    assert s.claim_job(eid, "w", LEASE, job_id=99) is None
+    s.close()
+
+
 def test_release_fail_and_retry(store: Store) -> None:
     eid = store.get_or_create_experiment("e", {}, provenance=PROV)
     store.add_jobs(eid, specs(1))

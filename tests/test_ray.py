@@ -22,8 +22,9 @@ ray = pytest.importorskip("ray")
 SMOKE = ["--preset", "smoke"]
 LONG_JOB = ["--algo", "sac", "--preset", "smoke", "--steps-per-task", "640",
             "--lease-seconds", "2"]
-EVALUATIONS = ("select kind, trained_task_index, eval_task_index, global_step, mean_return "
-               "from evaluations order by 1, 2, 3, 4")
+EVALUATIONS = ("select method, kind, trained_task_index, eval_task_index, global_step, "
+               "mean_return from evaluations e join jobs j on j.id = e.job_id "
+               "order by 1, 2, 3, 4, 5")
 
 
 @pytest.fixture(scope="module")

@@ -41,6 +41,9 @@ def test_run_stores_every_evaluation_once_and_rerun_adds_nothing(tmp_path, db_ur
     assert rows(db, "select count(*) from evaluations")[0][0] == before
     status = lrlbench("status", "--db", str(db))
     assert status.returncode == 0 and "done" in status.stdout and "random" in status.stdout
+    report = lrlbench("report", "--table", "--format", "csv", "--db", str(db))
+    assert report.returncode == 0, report.stderr
+    assert {"sac", "random"} <= {line.split(",")[1] for line in report.stdout.splitlines()}
 
 
 @pytest.mark.slow
@@ -119,6 +122,11 @@ def test_ctrl_c_checkpoints_and_resume_finishes(tmp_path):
     (["--algo", "sac", "--orders", "4"], "--orders 4 is out of range; the suite has 3"),
     (["--algo", "sac", "--steps-per-task", "0"], "--steps-per-task must be > 0, got 0"),
     (["--algo", "sac", "--preset", "huge"], "unknown preset 'huge'; valid: paper, quick, smoke"),
+    (["--algo", "sac", "--executor", "slurm"], "unknown executor 'slurm'; valid: local, ray"),
+    (["--algo", "sac", "--ray-address", "auto"], "--ray-address needs --executor ray"),
+    (["--algo", "sac", "--cpus-per-job", "0"], "--cpus-per-job must be > 0, got 0"),
+    (["--algo", "sac", "--executor", "ray", "--ray-address", "127.0.0.1:1"],
+     "cannot connect to the Ray cluster at '127.0.0.1:1'"),
 ])
 def test_bad_run_input_is_one_line_exit_2_and_stores_nothing(tmp_path, args, message):
     db = tmp_path / "runs.sqlite"

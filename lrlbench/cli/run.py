@@ -7,7 +7,6 @@ import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -300,7 +299,7 @@ def status(
     for col in ("job", "method", "order", "seed", "state", "task", "step", "steps/s", "ETA",
                 "heartbeat", "error"):
         table.add_column(col)
-    now = datetime.now(UTC).replace(tzinfo=None)
+    now = store.now()  # heartbeats were stamped on this clock, whichever host wrote them
     for j in store.jobs(exp_id):
         k = len(j.order)
         total = steps * k
@@ -309,7 +308,7 @@ def status(
             eta = f"{(total - (j.step or 0)) / j.steps_per_s / 60:.0f} min"
         beat = "-"
         if j.heartbeat_at is not None:
-            beat = f"{(now - j.heartbeat_at.replace(tzinfo=None)).total_seconds():.0f} s ago"
+            beat = f"{(now - j.heartbeat_at).total_seconds():.0f} s ago"
         error = (j.error or "").splitlines()[0][:60] if j.error else ""
         table.add_row(str(j.id), j.method, j.order_id, str(j.seed), j.state,
                       f"{min(j.task_index + 1, k)}/{k}" if j.state != "pending" else f"0/{k}",

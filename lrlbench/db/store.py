@@ -420,6 +420,13 @@ class Store:
             return self._clock()
         return func.timezone("UTC", func.now(), type_=DateTime)
 
+    def now(self) -> datetime:
+        """The clock leases are measured on (the database's on PostgreSQL), as aware UTC."""
+        if self._clock is not None:
+            return self._clock()
+        with self._reader.begin() as conn:
+            return conn.scalar(select(self._now())).replace(tzinfo=UTC)
+
     def _later(self, now: SQLNow, seconds: float) -> SQLNow:
         if isinstance(now, datetime):
             return now + timedelta(seconds=seconds)

@@ -15,6 +15,7 @@ pending. Ray is imported only here, so the local executor never needs it.
 from __future__ import annotations
 
 import signal
+import socket
 import threading
 from collections.abc import Sequence
 from pathlib import Path
@@ -79,6 +80,8 @@ class RayCluster:
             raise RayExecutorError("--executor ray needs Ray: pip install 'lrlbench[ray]'"
                                    ) from None
         self.ray = ray
+        if address is not None:
+            _check_reachable(address)
         try:
             if address is None:
                 ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
@@ -138,6 +141,18 @@ class RayCluster:
         states = {j.state for j in store.jobs(experiment_id)}
         store.close()
         return "interrupted" if interrupted or JobState.PENDING in states else "done"
+
+
+def _check_reachable(address: str) -> None:
+    """Fail in seconds on a HOST:PORT nobody listens on (ray.init would retry for minutes)."""
+    if address == "auto" or "://" in address or ":" not in address:
+        return
+    host, _, port = address.rpartition(":")
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except (OSError, ValueError) as e:
+        raise RayExecutorError(f"cannot connect to the Ray cluster at {address!r}: {e} (is "
+                               f"`ray start --head` running there?)") from None
 
 
 def _settle(ray: Any, ref: Any, job_id: int, console: Console) -> None:

@@ -56,14 +56,17 @@ def worker_name() -> str:
 def _heartbeat(url: str, job: ClaimedJob, progress: Progress, lease_s: float,
                stop: threading.Event) -> None:
     store = Store(url)
-    # Often enough for a live progress display, and well inside the lease.
-    while not stop.wait(min(max(lease_s / 4, 0.2), 5.0)):
-        alive = store.heartbeat(job.id, job.attempt, task_index=progress.task_index,
-                                step=progress.step, steps_per_s=progress.steps_per_s,
-                                lease_seconds=lease_s)
-        if not alive:
-            progress.lost.set()
-            return
+    try:
+        # Often enough for a live progress display, and well inside the lease.
+        while not stop.wait(min(max(lease_s / 4, 0.2), 5.0)):
+            alive = store.heartbeat(job.id, job.attempt, task_index=progress.task_index,
+                                    step=progress.step, steps_per_s=progress.steps_per_s,
+                                    lease_seconds=lease_s)
+            if not alive:
+                progress.lost.set()
+                return
+    finally:
+        store.close()  # one connection per job would pile up on a server over days
 
 
 def run_job(store: Store, url: str, job: ClaimedJob, protocol: Protocol, checkpoint_dir: Path,
