@@ -207,3 +207,19 @@ def interrupted_run(db: Path, *extra: str, until: str = "checkpoint is not null"
     os.killpg(proc.pid, signal.SIGINT)
     out, _ = proc.communicate(timeout=60)
     return proc.returncode, out
+
+
+def mid_task_worker(db: Path | str, proc: subprocess.Popen[str], timeout: float = 180) -> int:
+    """The pid of the worker process running the (only) job once it has passed a mid-task
+    checkpoint and 300 steps: the moment to kill it."""
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            found = rows(db, "select worker, step from jobs where checkpoint is not null "
+                             "and state='running'")
+        except Exception:  # the database or its tables do not exist yet
+            found = []
+        if found and found[0][1] >= 300:
+            return int(found[0][0].rsplit(":", 1)[1])
+        time.sleep(0.1)
+    raise AssertionError("the job never reached a mid-task checkpoint")

@@ -9,13 +9,12 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import final_matrices, interrupted_run, lrlbench, rows
+from conftest import final_matrices, interrupted_run, lrlbench, mid_task_worker, rows
 
 ray = pytest.importorskip("ray")
 
@@ -66,18 +65,7 @@ def test_killed_ray_worker_job_finishes_once_with_the_same_numbers(tmp_path: Pat
                                "--executor", "ray", "--ray-address", ray_address,
                                "--db", str(db)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    worker_pid, deadline = None, time.time() + 180
-    while time.time() < deadline and driver.poll() is None:
-        try:
-            found = rows(db, "select worker, step from jobs where checkpoint is not null "
-                             "and state='running'")
-        except Exception:  # the file or its tables do not exist yet
-            found = []
-        if found and found[0][1] >= 300:
-            worker_pid = int(found[0][0].rsplit(":", 1)[1])
-            break
-        time.sleep(0.1)
-    assert worker_pid is not None, "the job never reached a mid-task checkpoint"
+    worker_pid = mid_task_worker(db, driver)
     os.kill(worker_pid, signal.SIGKILL)  # the Ray worker process running the job
     _, err = driver.communicate(timeout=240)
     assert driver.returncode == 0, err

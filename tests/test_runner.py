@@ -6,12 +6,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import final_matrices, interrupted_run, lrlbench, rows
+from conftest import final_matrices, interrupted_run, lrlbench, mid_task_worker, rows
 
 SMOKE = ["--preset", "smoke", "--workers", "1"]
 
@@ -57,18 +56,7 @@ def test_sigkilled_worker_resumes_to_the_identical_p_matrix(tmp_path, db_url):
     proc = subprocess.Popen([sys.executable, "-m", "lrlbench", "run", *args, "--db", db],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=tmp_path)
-    worker_pid, deadline = None, time.time() + 120
-    while time.time() < deadline:
-        try:
-            found = rows(db, "select worker, step from jobs where checkpoint is not null "
-                             "and state='running'")
-        except Exception:  # no tables yet
-            found = []
-        if found and found[0][1] >= 300:
-            worker_pid = int(found[0][0].rsplit(":", 1)[1])
-            break
-        time.sleep(0.1)
-    assert worker_pid is not None, "the job never reached a mid-task checkpoint"
+    worker_pid = mid_task_worker(db, proc)
     os.kill(worker_pid, signal.SIGKILL)
     proc.communicate(timeout=60)
     state = rows(db, "select state, step from jobs")[0]
@@ -198,3 +186,26 @@ def test_resume_refuses_a_changed_suite_unless_forced(tmp_path):
     assert refused.returncode == 2 and "changed since it started" in refused.stderr
     assert "--force" in refused.stderr and rows(db, "select * from evaluations") == before
     assert rows(db, "select state from jobs") == [("pending",)]
+
+
+def _report_env(queue) -> None:
+    queue.put({k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")})
+
+
+def test_local_workers_get_thread_pools_of_their_share(monkeypatch):
+    """Workers spawned by the local pool see OpenMP/BLAS sized to --cpus-per-job (a BLAS pool
+    per core in each of two workers costs ~9 % of training speed); a user's value wins."""
+    import multiprocessing as mp
+
+    from lrlbench.runner.executor import thread_limits
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "3")
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    with thread_limits(2):
+        proc = ctx.Process(target=_report_env, args=(queue,))
+        proc.start()
+    assert queue.get(timeout=60) == {"OMP_NUM_THREADS": "2", "OPENBLAS_NUM_THREADS": "3"}
+    proc.join(timeout=30)
+    assert "OMP_NUM_THREADS" not in os.environ  # the parent's environment is restored
