@@ -117,7 +117,7 @@ def test_ctrl_c_of_the_ray_driver_checkpoints_and_resume_finishes(tmp_path: Path
     db = tmp_path / "runs.sqlite"
     ray_args = ["--executor", "ray", "--ray-address", ray_address]
     code, out = interrupted_run(db, *ray_args, "--steps-per-task", "3000")
-    assert code == 130 and "lrlbench resume --experiment" in out
+    assert code == 130 and "lrlbench resume --experiment" in out, out
     state, checkpoint = rows(db, "select state, checkpoint from jobs")[0]
     assert state == "pending" and checkpoint and Path(checkpoint).exists()
     resumed = lrlbench("resume", "--db", str(db), *ray_args)

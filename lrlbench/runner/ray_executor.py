@@ -120,27 +120,36 @@ class RayCluster:
         task = ray.remote(run_job_task).options(num_cpus=cpus_per_job, max_retries=MAX_RETRIES)
         refs = {task.remote(url, experiment_id, job_id, protocol, str(checkpoint_dir.resolve()),
                             cpus_per_job): job_id for job_id in job_ids}
-        display = JobsDisplay(console, protocol)
-        interrupted = False
         pending = list(refs)
+        # Ctrl-C sets a flag the loop checks, rather than a KeyboardInterrupt that could land
+        # inside Ray's or the database's calls; a second Ctrl-C interrupts at once.
+        interrupted = threading.Event()
+
+        def on_sigint(*_: object) -> None:
+            interrupted.set()
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+
+        previous = signal.signal(signal.SIGINT, on_sigint)
         try:
-            with display:
-                while pending:
+            with JobsDisplay(console, protocol) as display:
+                while pending and not interrupted.is_set():
                     done, pending = ray.wait(pending, num_returns=len(pending), timeout=poll_s)
                     for ref in done:
                         _settle(ray, ref, refs[ref], console)
                     display.update(store.jobs(experiment_id))
                 display.update(store.jobs(experiment_id))
-        except KeyboardInterrupt:
-            interrupted = True
-            console.print("[yellow]interrupted: Ray tasks are checkpointing their jobs…[/]")
-            for ref in pending:
-                ray.cancel(ref)
-            for ref in pending:
-                _settle(ray, ref, refs[ref], console)
+            if interrupted.is_set():
+                console.print("[yellow]interrupted: Ray tasks are checkpointing their jobs…[/]")
+                for ref in pending:
+                    ray.cancel(ref)
+                for ref in pending:
+                    _settle(ray, ref, refs[ref], console)
+        finally:
+            signal.signal(signal.SIGINT, previous)
         states = {j.state for j in store.jobs(experiment_id)}
         store.close()
-        return "interrupted" if interrupted or JobState.PENDING in states else "done"
+        return ("interrupted" if interrupted.is_set() or JobState.PENDING in states
+                else "done")
 
 
 def _check_reachable(address: str) -> None:
