@@ -12,6 +12,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+import traceback
 from collections.abc import Callable, Iterator
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -419,7 +420,7 @@ def claim_all(url: str, fresh_url: str, eid: int, name: str, barrier: Any, resul
             assert s.finish_job(job.id, job.attempt)
         s.close()
     except Exception as e:  # reported to the parent, which fails the test
-        error = repr(e)
+        error = f"{e!r}\n{traceback.format_exc()}"
     results.put((race_id, claimed, error))
 
 
