@@ -54,27 +54,53 @@ def memory_cap_bytes(cap_mb: float | None) -> int | None:
     return None if cap_mb is None else int(cap_mb * MIB)
 
 
+class EpisodicMemoryMethod(Method):
+    """A method whose only past-task data is a tiny episodic memory, filled when each task
+    ends (A-GEM, GEM). `memory_changed` is where a subclass drops what it derived from the
+    memories."""
+
+    def __init__(self, config: Any) -> None:
+        super().__init__(config)
+        self.memory = EpisodicMemory(config.memory_per_task, memory_cap_bytes(config.memory_cap_mb))
+
+    def _past(self, task: int) -> list[int]:
+        return [k for k in self.memory.tasks if k != task]
+
+    def memory_changed(self) -> None:
+        """Called after the memories were filled or restored."""
+
+    def after_task(self, ctx: TaskContext) -> None:
+        self.memory.store(ctx.task, ctx.agent.buffers[ctx.task], ctx.agent.generator)
+        self.memory_changed()
+
+    def memory_bytes(self) -> dict[int, int]:
+        return self.memory.nbytes()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"memory": self.memory.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.memory.load_state_dict(state["memory"])
+        self.memory_changed()
+
+
 def flat(tensors: list[Tensor]) -> Tensor:
     """One vector of ``tensors``' entries, in order."""
     return torch.cat([t.reshape(-1) for t in tensors])
 
 
 @register("agem", config=AGEMConfig, category="gradient")
-class AGEM(Method):
+class AGEM(EpisodicMemoryMethod):
     """Averaged gradient episodic memory: no actor step may raise the average past-task loss."""
 
     config: AGEMConfig
 
     def __init__(self, config: AGEMConfig) -> None:
         super().__init__(config)
-        self.memory = EpisodicMemory(config.memory_per_task, memory_cap_bytes(config.memory_cap_mb))
         # Which actor parameters carry g and g_ref depends only on (task, past tasks): cached.
         self._layout_key: tuple[int, tuple[int, ...]] | None = None
         self._shared: list[int] = []
         self._ref_only: list[int] = []
-
-    def _past(self, task: int) -> list[int]:
-        return [k for k in self.memory.tasks if k != task]
 
     def reference_gradient(self, params: list[Tensor], ctx: TaskContext
                            ) -> tuple[Tensor | None, ...]:
@@ -114,15 +140,5 @@ class AGEM(Method):
             for i, grad in zip(self._ref_only, torch._foreach_mul(ref_only, scale), strict=True):
                 params[i].grad = grad
 
-    def after_task(self, ctx: TaskContext) -> None:
-        self.memory.store(ctx.task, ctx.agent.buffers[ctx.task], ctx.agent.generator)
-
-    def memory_bytes(self) -> dict[int, int]:
-        return self.memory.nbytes()
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"memory": self.memory.state_dict()}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.memory.load_state_dict(state["memory"])
+    def memory_changed(self) -> None:
         self._layout_key = None

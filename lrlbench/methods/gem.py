@@ -22,7 +22,7 @@ work, since every cotangent runs through every task's graph. At the paper's shap
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import quadprog
@@ -30,11 +30,10 @@ import torch
 from torch import Tensor, nn
 from torch.nn.utils.rnn import pad_sequence
 
-from lrlbench.methods.agem import flat, memory_cap_bytes
-from lrlbench.methods.base import Method, TaskContext
+from lrlbench.methods.agem import EpisodicMemoryMethod, flat
+from lrlbench.methods.base import TaskContext
 from lrlbench.methods.ewc import check_taps, tap_linears, trunk_linears
 from lrlbench.methods.l2 import check_cap, is_number
-from lrlbench.methods.memory import EpisodicMemory
 from lrlbench.methods.registry import register
 from lrlbench.sac.replay import Batch
 
@@ -103,19 +102,15 @@ def solve_dual(gram: Tensor, gg: Tensor, margin: float, eps: float) -> Tensor:
 
 
 @register("gem", config=GEMConfig, category="gradient")
-class GEM(Method):
+class GEM(EpisodicMemoryMethod):
     """Gradient episodic memory: no actor step may raise any single past task's loss."""
 
     config: GEMConfig
 
     def __init__(self, config: GEMConfig) -> None:
         super().__init__(config)
-        self.memory = EpisodicMemory(config.memory_per_task, memory_cap_bytes(config.memory_cap_mb))
         self._layout: _TrunkLayout | None = None
         self._whole: dict[int, Batch] = {}  # whole-memory batches, rebuilt when memories change
-
-    def _past(self, task: int) -> list[int]:
-        return [k for k in self.memory.tasks if k != task]
 
     def _trunk_layout(self, agent: SACAgent) -> _TrunkLayout:
         if self._layout is None:
@@ -196,16 +191,5 @@ class GEM(Method):
             for p, grad in zip(heads[k].parameters(), head_grads, strict=True):
                 p.grad = coef * grad
 
-    def after_task(self, ctx: TaskContext) -> None:
-        self.memory.store(ctx.task, ctx.agent.buffers[ctx.task], ctx.agent.generator)
-        self._whole = {}
-
-    def memory_bytes(self) -> dict[int, int]:
-        return self.memory.nbytes()
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"memory": self.memory.state_dict()}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.memory.load_state_dict(state["memory"])
+    def memory_changed(self) -> None:
         self._whole = {}
