@@ -1,0 +1,86 @@
+"""Write `reference_smoke.json`: every stored number of a smoke run of every method, and of a
+short `lrlbench train`, as computed by the code of the commit this file names.
+
+Made before the engine refactor (issue 11) and read by `tests/test_reference.py`, which reruns
+the same commands on today's code and requires the same numbers, bit for bit. Rerun it only on
+purpose (a change that is meant to change what a run computes), and say so in the changelog:
+
+    MUJOCO_GL=egl python tests/data/make_reference.py
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import sqlite3
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).parent
+METHODS = ["oracle", "random", "sac", "l2", "ewc", "agem", "gem", "er", "clos", "apd"]
+RUN = ["run", *[a for m in METHODS for a in ("--algo", m)], "--preset", "smoke",
+       "--workers", "2", "--experiment", "reference"]
+TRAIN = ["train", "--task", "T3", "--steps", "300", "--eval-every", "100",
+         "--eval-episodes", "1", "--random-steps", "100"]
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def lrlbench(*args: str, cwd: Path) -> None:
+    subprocess.run([sys.executable, "-m", "lrlbench", *args], cwd=cwd, check=True,
+                   capture_output=True, text=True)
+
+
+def stored_numbers(db: Path) -> dict[str, dict[str, list]]:
+    """Per job (method/order/seed): its evaluation rows and train-log rows, in a stable order."""
+    con = sqlite3.connect(db)
+    out: dict[str, dict[str, list]] = {}
+    for job_id, method, order_id, seed in con.execute(
+            "select id, method, order_id, seed from jobs order by id"):
+        evals = con.execute(
+            "select kind, trained_task_index, eval_task_index, eval_task_id, global_step, "
+            "mean_return, std_return, success_rate, n_episodes from evaluations "
+            "where job_id=? order by kind, trained_task_index, global_step, eval_task_index",
+            (job_id,)).fetchall()
+        log = con.execute("select global_step, task_index, metrics_json from train_log "
+                          "where job_id=? order by global_step", (job_id,)).fetchall()
+        out[f"{method}/{order_id}/{seed}"] = {
+            "evaluations": [list(r) for r in evals],
+            "train_log": [[s, t, json.loads(m)] for s, t, m in log]}
+    con.close()
+    return out
+
+
+def train_curve(folder: Path) -> list[list[str]]:
+    """`lrlbench train`'s curve.csv without its wall-clock column."""
+    lines = (folder / "curve.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    keep = [i for i, name in enumerate(header) if name != "wall_s"]
+    return [[line.split(",")[i] for i in keep] for line in lines]
+
+
+def make(work: Path) -> dict:
+    lrlbench(*RUN, "--db", str(work / "runs.sqlite"), cwd=work)
+    lrlbench(*TRAIN, "--out", str(work / "train"), cwd=work)
+    return {"jobs": stored_numbers(work / "runs.sqlite"), "train": train_curve(work / "train")}
+
+
+if __name__ == "__main__":
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                            cwd=HERE).stdout.strip()
+    with tempfile.TemporaryDirectory() as tmp:
+        numbers = make(Path(tmp))
+    numbers["made_by"] = {"commit": commit, "machine": platform.machine(), "cpu": cpu_model(),
+                          "run": " ".join(["lrlbench", *RUN]), "train": " ".join(["lrlbench", *TRAIN])}
+    (HERE / "reference_smoke.json").write_text(json.dumps(numbers, indent=0) + "\n")
+    print(f"wrote {HERE / 'reference_smoke.json'} from {commit}")
