@@ -20,7 +20,7 @@ def test_specs_and_constant_40_step_episodes(task_id):
     spec = env.action_spec()
     assert spec.shape == (ACT_DIM,) and np.all(spec.minimum == -1) and np.all(spec.maximum == 1)
     obs_spec = env.observation_spec()
-    assert sum(int(np.prod(s.shape)) for s in obs_spec.values()) == OBS_DIM + 1  # + raw angle
+    assert sum(int(np.prod(s.shape)) for s in obs_spec.values()) == OBS_DIM  # what FlatEnv sees
     for _ in range(2):  # also after an automatic reset
         ts, n = env.reset(), 0
         while not ts.last():
@@ -38,9 +38,8 @@ def test_flat_env_matches_composer_env_and_is_deterministic(task_id, flat_envs):
     composer_obs, composer_rewards = [], []
     for a in actions:
         ts = env.step(a)
-        o = ts.observation
-        composer_obs.append(np.concatenate([o["claw/joint_positions"], o["claw/joint_velocities"],
-                                            o["valve_cos_sin"], o["target_error"]]))
+        # The observation a dm_control user flattens, in its own order, is the engine's.
+        composer_obs.append(np.concatenate([np.ravel(v) for v in ts.observation.values()]))
         composer_rewards.append(ts.reward)
     assert ts.last()
     runs = []

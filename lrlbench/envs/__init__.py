@@ -1,4 +1,12 @@
-"""The ten D'Claw valve-turning tasks, composed with dm_control (PyMJCF + composer)."""
+"""The ten D'Claw valve-turning tasks, composed with dm_control (PyMJCF + composer).
+
+`suite` parses and validates the suite file (`tasks/dclaw10.toml`: geometry, physics, reward,
+orders); `claw`, `valve` and `task` build the composer entities and the task; `flat` is the
+engine's fast adapter over raw MuJoCo (`FlatEnv`: the same observation and reward as the
+composer environment, without its per-step overhead); `gym` registers Gymnasium environments;
+`render` and `scripted` serve `lrlbench tasks render | check`. `load` and `load_flat` are the
+entry points.
+"""
 
 from __future__ import annotations
 

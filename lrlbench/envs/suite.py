@@ -8,6 +8,8 @@ code. Validation errors are one line naming the file, the field and what would b
 from __future__ import annotations
 
 import importlib.resources
+import math
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -146,6 +148,38 @@ class Suite:
         return tuple(order)
 
 
+@dataclass(frozen=True)
+class Range:
+    """A finite interval a suite value must lie in (NaN and infinities never do)."""
+
+    lo: float
+    hi: float
+    lo_open: bool = False
+
+    def __contains__(self, value: object) -> bool:
+        if not isinstance(value, int | float) or not math.isfinite(value):
+            return False
+        return (self.lo < value if self.lo_open else self.lo <= value) and value <= self.hi
+
+    def __str__(self) -> str:
+        return f"{'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}]"
+
+
+# Physically sensible, generous bounds: wide enough for any real variation of the claw and
+# valves, narrow enough that no value can hang the simulator or blow up memory.
+POSITIVE_LENGTH = Range(0, 1, lo_open=True)  # metres
+COORDINATE = Range(-1, 1)  # metres from the hinge
+ANGLE = Range(-100, 100)  # radians
+DEGREES = Range(-360, 360)
+WEIGHT = Range(-1e4, 1e4)  # reward weights and bonuses
+THRESHOLD = Range(0, 100, lo_open=True)
+MAX_PIECES = 64  # copies, polygon sides, prism vertices
+_ID = re.compile(r"[A-Za-z0-9_-]{1,32}")
+_TEXT = re.compile(r"[^\x00-\x1f\x7f]{1,200}")
+_PATTERN_MEANING = {_ID: "1 to 32 letters, digits, '_' or '-'",
+                    _TEXT: "a non-empty line of at most 200 characters"}
+
+
 class _Reader:
     """Typed access to a TOML table that reports errors as `file: field: problem`."""
 
@@ -163,42 +197,40 @@ class _Reader:
             raise self.fail(key, "missing required field")
         return default
 
-    def number(self, key: str, default: Any = None, *, positive: bool = False,
-               nonneg: bool = False) -> float:
+    def number(self, key: str, valid: Range, default: Any = None) -> float:
         value = self._get(key, _REQUIRED if default is None else default)
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self.fail(key, f"expected a number, got {value!r}")
-        if positive and not value > 0:
-            raise self.fail(key, f"must be > 0, got {value!r}")
-        if nonneg and value < 0:
-            raise self.fail(key, f"must be >= 0, got {value!r}")
+            raise self.fail(key, f"expected a number in {valid}, got {value!r}")
+        if value not in valid:
+            raise self.fail(key, f"must be in {valid}, got {value!r}")
         return float(value)
 
-    def integer(self, key: str, default: Any = None, *, minimum: int = 1) -> int:
+    def integer(self, key: str, valid: Range, default: Any = None) -> int:
         value = self._get(key, _REQUIRED if default is None else default)
         if isinstance(value, bool) or not isinstance(value, int):
-            raise self.fail(key, f"expected an integer, got {value!r}")
-        if value < minimum:
-            raise self.fail(key, f"must be >= {minimum}, got {value!r}")
+            raise self.fail(key, f"expected an integer in {valid}, got {value!r}")
+        if value not in valid:
+            raise self.fail(key, f"must be in {valid}, got {value!r}")
         return value
 
-    def string(self, key: str) -> str:
+    def string(self, key: str, pattern: re.Pattern[str] = _TEXT) -> str:
         value = self._get(key, _REQUIRED)
-        if not isinstance(value, str) or not value:
-            raise self.fail(key, f"expected a non-empty string, got {value!r}")
+        if not isinstance(value, str) or not pattern.fullmatch(value):
+            raise self.fail(key, f"expected {_PATTERN_MEANING[pattern]}, got {value!r}")
         return value
 
-    def numbers(self, key: str, length: int | None = None, default: Any = None, *,
-                positive: bool = False) -> tuple[float, ...]:
+    def numbers(self, key: str, length: int, valid: Range, default: Any = None
+                ) -> tuple[float, ...]:
         value = self._get(key, _REQUIRED if default is None else default)
         if not isinstance(value, list) or not all(
             isinstance(v, int | float) and not isinstance(v, bool) for v in value
         ):
-            raise self.fail(key, f"expected a list of numbers, got {value!r}")
-        if length is not None and len(value) != length:
+            raise self.fail(key, f"expected a list of {length} numbers in {valid}, "
+                                 f"got {value!r}")
+        if len(value) != length:
             raise self.fail(key, f"expected {length} numbers, got {len(value)}")
-        if positive and any(v <= 0 for v in value):
-            raise self.fail(key, f"every value must be > 0, got {value!r}")
+        if any(v not in valid for v in value):
+            raise self.fail(key, f"every value must be in {valid}, got {value!r}")
         return tuple(float(v) for v in value)
 
     def sub(self, key: str) -> _Reader:
@@ -222,17 +254,19 @@ def _parse_geom(r: _Reader) -> GeomSpec:
     gtype = r.string("type")
     if gtype not in GEOM_TYPES:
         raise r.fail("type", f"unknown geom type {gtype!r}; valid: {', '.join(GEOM_TYPES)}")
-    size = r.numbers("size", _SIZE_LEN[gtype], positive=True)
+    size = r.numbers("size", _SIZE_LEN[gtype], POSITIVE_LENGTH)
     sides, vertices = 0, ()
     if gtype == "polygon":
-        sides = r.integer("sides", minimum=3)
+        sides = r.integer("sides", Range(3, MAX_PIECES))
     if gtype == "prism":
         raw = r._get("vertices", _REQUIRED)
-        if not isinstance(raw, list) or len(raw) < 3 or not all(
-            isinstance(v, list) and len(v) == 2 and all(isinstance(c, int | float) for c in v)
+        if not isinstance(raw, list) or not 3 <= len(raw) <= MAX_PIECES or not all(
+            isinstance(v, list) and len(v) == 2 and all(c in COORDINATE for c in v)
+            and not any(isinstance(c, bool) for c in v)
             for v in raw
         ):
-            raise r.fail("vertices", "expected at least 3 [x, y] points")
+            raise r.fail("vertices", f"expected 3 to {MAX_PIECES} [x, y] points, each "
+                                     f"coordinate in {COORDINATE}")
         vertices = tuple((float(x), float(y)) for x, y in raw)
         if not _is_convex_ccw(vertices):
             raise r.fail("vertices", "must form a convex polygon in counter-clockwise order "
@@ -240,9 +274,9 @@ def _parse_geom(r: _Reader) -> GeomSpec:
     return GeomSpec(
         type=gtype,
         size=size,
-        pos=r.numbers("pos", 3, default=[0.0, 0.0, 0.0]),  # type: ignore[arg-type]
-        yaw_deg=r.number("yaw_deg", 0.0),
-        copies=r.integer("copies", 1),
+        pos=r.numbers("pos", 3, COORDINATE, default=[0.0, 0.0, 0.0]),  # type: ignore[arg-type]
+        yaw_deg=r.number("yaw_deg", DEGREES, 0.0),
+        copies=r.integer("copies", Range(1, MAX_PIECES), 1),
         sides=sides,
         vertices=vertices,
     )
@@ -261,69 +295,91 @@ def _parse(file: str, data: dict[str, Any]) -> Suite:
     root = _Reader(file, data, "")
     t = root.sub("timing")
     timing = TimingSpec(
-        physics_timestep=t.number("physics_timestep", positive=True),
-        substeps=t.integer("substeps"),
-        episode_steps=t.integer("episode_steps"),
+        physics_timestep=t.number("physics_timestep", Range(0, 0.1, lo_open=True)),
+        substeps=t.integer("substeps", Range(1, 1000)),
+        episode_steps=t.integer("episode_steps", Range(1, 10_000)),
     )
-    c = root.sub("claw")
+    claw = _parse_claw(root.sub("claw"))
+    v = root.sub("valve")
+    valve = ValveSpec(
+        center_height=v.number("center_height", POSITIVE_LENGTH),
+        hinge_damping=v.number("hinge_damping", Range(0, 1e3)),
+        mass=v.number("mass", Range(0, 100, lo_open=True)),
+        friction=v.number("friction", Range(0, 10, lo_open=True)),
+        start_angle=v.number("start_angle", ANGLE),
+        target_angle=v.number("target_angle", ANGLE),
+    )
+    w = root.sub("reward")
+    reward = RewardSpec(
+        target_dist=w.number("target_dist", WEIGHT),
+        pose_diff=w.number("pose_diff", WEIGHT),
+        joint_vel=w.number("joint_vel", WEIGHT),
+        joint_vel_threshold=w.number("joint_vel_threshold", Range(0, 100)),
+        bonus_small=w.number("bonus_small", WEIGHT),
+        bonus_small_threshold=w.number("bonus_small_threshold", THRESHOLD),
+        bonus_big=w.number("bonus_big", WEIGHT),
+        bonus_big_threshold=w.number("bonus_big_threshold", THRESHOLD),
+        success_threshold=w.number("success_threshold", Range(0, math.pi, lo_open=True)),
+    )
+    tasks = _parse_tasks(root)
+    orders = _parse_orders(root.sub("orders"), tasks)
+    if not orders:
+        raise root.fail("orders", "define at least one task order")
+    return Suite(
+        name=root.string("name"), path=file, timing=timing, claw=claw, valve=valve,
+        reward=reward, tasks=tasks, orders=orders,
+    )
+
+
+def _parse_claw(c: _Reader) -> ClawSpec:
     ranges = c._get("joint_ranges", _REQUIRED)
     if (not isinstance(ranges, list) or len(ranges) != 3
-            or not all(isinstance(p, list) and len(p) == 2 and p[0] < p[1] for p in ranges)):
-        raise c.fail("joint_ranges", "expected 3 [low, high] pairs with low < high "
-                     "(base, middle, tip)")
+            or not all(isinstance(p, list) and len(p) == 2
+                       and all(v in ANGLE and not isinstance(v, bool) for v in p)
+                       and p[0] < p[1] for p in ranges)):
+        raise c.fail("joint_ranges", f"expected 3 [low, high] pairs of numbers in {ANGLE} "
+                     "with low < high (base, middle, tip)")
     claw = ClawSpec(
-        mount_height=c.number("mount_height", positive=True),
-        mount_radius=c.number("mount_radius", positive=True),
-        finger_angles_deg=c.numbers("finger_angles_deg", 3),  # type: ignore[arg-type]
-        link_lengths=c.numbers("link_lengths", 3, positive=True),  # type: ignore[arg-type]
-        link_radius=c.number("link_radius", positive=True),
-        tip_radius=c.number("tip_radius", positive=True),
-        link_mass=c.number("link_mass", positive=True),
+        mount_height=c.number("mount_height", POSITIVE_LENGTH),
+        mount_radius=c.number("mount_radius", POSITIVE_LENGTH),
+        finger_angles_deg=c.numbers("finger_angles_deg", 3, DEGREES),  # type: ignore[arg-type]
+        link_lengths=c.numbers("link_lengths", 3, POSITIVE_LENGTH),  # type: ignore[arg-type]
+        link_radius=c.number("link_radius", POSITIVE_LENGTH),
+        tip_radius=c.number("tip_radius", POSITIVE_LENGTH),
+        link_mass=c.number("link_mass", Range(0, 10, lo_open=True)),
         joint_ranges=tuple((float(lo), float(hi)) for lo, hi in ranges),
-        reset_pose=c.numbers("reset_pose", 3),  # type: ignore[arg-type]
-        kp=c.number("kp", positive=True),
-        joint_damping=c.number("joint_damping", nonneg=True),
-        armature=c.number("armature", nonneg=True),
-        max_joint_speed=c.number("max_joint_speed", positive=True),
-        tip_friction=c.number("tip_friction", positive=True),
-        reset_noise=c.number("reset_noise", nonneg=True),
+        reset_pose=c.numbers("reset_pose", 3, ANGLE),  # type: ignore[arg-type]
+        kp=c.number("kp", Range(0, 1e4, lo_open=True)),
+        joint_damping=c.number("joint_damping", Range(0, 1e3)),
+        armature=c.number("armature", Range(0, 10)),
+        max_joint_speed=c.number("max_joint_speed", Range(0, 100, lo_open=True)),
+        tip_friction=c.number("tip_friction", Range(0, 10, lo_open=True)),
+        reset_noise=c.number("reset_noise", Range(0, 1)),
     )
     for k, (q, (lo, hi)) in enumerate(zip(claw.reset_pose, claw.joint_ranges, strict=True)):
         if not lo <= q <= hi:
             raise c.fail("reset_pose", f"joint {k} value {q} lies outside its range [{lo}, {hi}]")
-    v = root.sub("valve")
-    valve = ValveSpec(
-        center_height=v.number("center_height", positive=True),
-        hinge_damping=v.number("hinge_damping", nonneg=True),
-        mass=v.number("mass", positive=True),
-        friction=v.number("friction", positive=True),
-        start_angle=v.number("start_angle"),
-        target_angle=v.number("target_angle"),
-    )
-    w = root.sub("reward")
-    reward = RewardSpec(
-        target_dist=w.number("target_dist"),
-        pose_diff=w.number("pose_diff"),
-        joint_vel=w.number("joint_vel"),
-        joint_vel_threshold=w.number("joint_vel_threshold", nonneg=True),
-        bonus_small=w.number("bonus_small"),
-        bonus_small_threshold=w.number("bonus_small_threshold", positive=True),
-        bonus_big=w.number("bonus_big"),
-        bonus_big_threshold=w.number("bonus_big_threshold", positive=True),
-        success_threshold=w.number("success_threshold", positive=True),
-    )
+    return claw
+
+
+def _parse_tasks(root: _Reader) -> dict[str, TaskSpec]:
     tasks: dict[str, TaskSpec] = {}
     for tr in root.tables("tasks"):
-        task_id = tr.string("id")
+        task_id = tr.string("id", _ID)
         if task_id in tasks:
             raise tr.fail("id", f"duplicate task id {task_id!r}; ids must be unique")
         tasks[task_id] = TaskSpec(
             id=task_id, shape=tr.string("shape"),
             geoms=tuple(_parse_geom(g) for g in tr.tables("geoms")),
         )
+    return tasks
+
+
+def _parse_orders(o: _Reader, tasks: dict[str, TaskSpec]) -> dict[str, tuple[str, ...]]:
     orders: dict[str, tuple[str, ...]] = {}
-    o = root.sub("orders")
     for name, order in o.table.items():
+        if not _ID.fullmatch(name):
+            raise o.fail(name, f"an order's name must be {_PATTERN_MEANING[_ID]}")
         if not isinstance(order, list) or not order or not all(isinstance(x, str) for x in order):
             raise o.fail(name, "expected a non-empty list of task ids")
         for x in order:
@@ -332,12 +388,7 @@ def _parse(file: str, data: dict[str, Any]) -> Suite:
         if len(set(order)) != len(order):
             raise o.fail(name, "repeats a task; each task may appear once")
         orders[name] = tuple(order)
-    if not orders:
-        raise root.fail("orders", "define at least one task order")
-    return Suite(
-        name=root.string("name"), path=file, timing=timing, claw=claw, valve=valve,
-        reward=reward, tasks=tasks, orders=orders,
-    )
+    return orders
 
 
 def load_suite(path: str | Path | None = None) -> Suite:

@@ -135,15 +135,16 @@ class ValveTurn(composer.Task):
                                     suite.claw.max_joint_speed * timing.control_timestep)
         self.reward_fn = Reward(suite.reward, self.claw.reset_pose, suite.valve.target_angle)
         self._targets = np.zeros(ACT_DIM)
-        for obs in (self.claw.observables.joint_positions, self.claw.observables.joint_velocities,
-                    self.valve.observables.angle):
-            obs.enabled = True
         self._task_observables = {
             "valve_cos_sin": observable.Generic(self._valve_cos_sin),
             "target_error": observable.Generic(
                 lambda physics: np.array([self.reward_fn.error(self._angle(physics))])),
         }
-        for obs in self._task_observables.values():
+        # The engine's observation, in its order: what FlatEnv computes from raw MuJoCo.
+        self._enabled = (self.claw.observables.joint_positions,
+                         self.claw.observables.joint_velocities,
+                         *self._task_observables.values())
+        for obs in self._enabled:
             obs.enabled = True
 
     @property
@@ -153,6 +154,17 @@ class ValveTurn(composer.Task):
     @property
     def task_observables(self) -> dict[str, observable.Observable]:
         return self._task_observables
+
+    @property
+    def observables(self) -> dict[str, observable.Observable]:
+        """Every observable, the enabled ones first and in `FlatEnv`'s order (joint positions,
+        joint velocities, valve cos/sin, target error), so that a dm_control user flattening
+        the observation sees the same 21 values as the engine. The valve's raw angle stays
+        available (disabled): cos/sin carry it without the wrap-around."""
+        named = super().observables
+        first = {id(obs) for obs in self._enabled}
+        ordered = {key: obs for obs in self._enabled for key, o in named.items() if o is obs}
+        return ordered | {k: o for k, o in named.items() if id(o) not in first}
 
     def action_spec(self, physics: object) -> specs.BoundedArray:
         return specs.BoundedArray((ACT_DIM,), np.float32, -1.0, 1.0, name="joint_targets")
