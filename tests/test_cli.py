@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -41,7 +42,7 @@ def test_bad_suite_file_is_one_line_and_exit_code_2(tmp_path):
     result = lrlbench("tasks", "check", "--suite", str(bad))
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "bad.toml: claw.kp: must be > 0, got -1.0" in lines[0]
+    assert len(lines) == 1 and "bad.toml: claw.kp: must be in (0, 10000], got -1.0" in lines[0]
 
 
 def test_train_rejects_unknown_task_with_valid_ids():
@@ -68,3 +69,51 @@ def test_help_is_fast_and_imports_no_torch():
     code = ("import sys; from lrlbench.cli.app import app; "
             "assert 'torch' not in sys.modules and 'mujoco' not in sys.modules")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def finished_by_two_revisions(db: Path) -> None:
+    """A smoke experiment whose two jobs were finished by revisions aaaaaaaa and bbbbbbbb."""
+    from dataclasses import replace
+
+    from lrlbench.db import AttemptProvenance, JobSpec, Store
+    from lrlbench.envs import load_suite
+    from lrlbench.runner.experiment import build_protocol, load_presets
+
+    protocol = build_protocol(load_suite(), load_presets()["smoke"],
+                              {"runner": {"lease_seconds": 60.0}}, None)
+    store = Store(f"sqlite:///{db}")
+    store.init_schema()
+    exp = store.get_or_create_experiment("old-code", protocol.to_dict(),
+                                         config_hash=protocol.config_hash())
+    store.add_jobs(exp, [JobSpec("sac", "forward", ("T0",), seed) for seed in (0, 1)])
+    for sha in "ab":
+        job = store.claim_job(exp, "w", 60.0, provenance=replace(
+            AttemptProvenance.collect(), git_sha=sha * 40, dirty=False))
+        assert job is not None and store.finish_job(job.id, job.attempt)
+    store.close()
+
+
+def test_resume_says_when_finished_jobs_came_from_other_code(tmp_path):
+    from conftest import dump
+
+    db = tmp_path / "runs.sqlite"
+    finished_by_two_revisions(db)
+    before = dump(f"sqlite:///{db}")
+    result = lrlbench("resume", "--db", str(db))
+    assert result.returncode == 0, result.stderr
+    first = result.stdout.splitlines()[0]
+    assert first.startswith("note: 2 finished job(s) of experiment 'old-code' were computed by "
+                            "other or uncommitted code (aaaaaaaa (1 job), bbbbbbbb (1 job))")
+    assert "nothing to do" in result.stdout
+    refused = lrlbench("resume", "--db", str(db), "--require-same-code")
+    assert refused.returncode == 2
+    (line,) = refused.stderr.strip().splitlines()
+    assert "aaaaaaaa (1 job), bbbbbbbb (1 job)" in line and "--require-same-code refuses" in line
+    assert dump(f"sqlite:///{db}") == before
+    status = subprocess.run([sys.executable, "-m", "lrlbench", "status", "--db", str(db)],
+                            capture_output=True, text=True, timeout=300,
+                            env={**os.environ, "COLUMNS": "200"})
+    assert status.returncode == 0, status.stderr
+    assert "aaaaaaaa" in status.stdout and "bbbbbbbb" in status.stdout
+    info = lrlbench("db", "info", "--db", str(db))
+    assert "aaaaaaaa (1 job), bbbbbbbb (1 job)" in " ".join(info.stdout.split())

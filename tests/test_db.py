@@ -14,6 +14,7 @@ import sys
 import time
 import traceback
 from collections.abc import Callable, Iterator
+from dataclasses import replace
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,7 @@ from sqlalchemy import exc as sa_exc
 import lrlbench
 from lrlbench.db import (
     SCHEMA_VERSION,
+    AttemptProvenance,
     ConfigMismatchError,
     DatabaseError,
     EvalKind,
@@ -40,6 +42,7 @@ from lrlbench.db import (
     TrainRow,
     UnknownExperimentError,
     migrate,
+    results,
 )
 from lrlbench.db.models import Base
 
@@ -87,6 +90,11 @@ def store(db_url: str) -> Iterator[Store]:
     s.close()
 
 
+def count(url: str, table: str) -> int:
+    """Rows in a table, read without the Store."""
+    return len(dump(url)[table])
+
+
 def assert_one_line_error(excinfo: pytest.ExceptionInfo[DatabaseError], *needles: str) -> None:
     message = str(excinfo.value)
     assert "\n" not in message
@@ -102,7 +110,7 @@ TABLES = {"meta", "experiments", "jobs", "evaluations", "train_log", "attempts"}
 def test_schema_created_once_and_reinit_is_a_noop(db_url: str) -> None:
     first = Store(db_url)
     first.init_schema()
-    assert {t: first.count_rows(t) for t in TABLES} == {
+    assert {t: count(db_url, t) for t in TABLES} == {
         "meta": 2, "experiments": 0, "jobs": 0, "evaluations": 0, "train_log": 0, "attempts": 0}
     first.close()
     before = dump(db_url)
@@ -142,9 +150,10 @@ def set_schema_version(url: str, version: int) -> None:
 
 
 @pytest.mark.parametrize(("version", "needle"), [
-    (99, "written by a newer lrlbench (schema 99; this one reads up to 2); upgrade lrlbench"),
-    (1, "has schema 1, older than this lrlbench's 2; back it up, then run `lrlbench db upgrade "
-        "--db "),
+    (99, f"written by a newer lrlbench (schema 99; this one reads up to {SCHEMA_VERSION}); "
+         "upgrade lrlbench"),
+    (1, f"has schema 1, older than this lrlbench's {SCHEMA_VERSION}; back it up, then run "
+        "`lrlbench db upgrade --db "),
 ])
 def test_other_schema_version_refused_untouched(db_url: str, version: int, needle: str) -> None:
     Store(db_url).init_schema()
@@ -206,7 +215,7 @@ def test_older_schema_refused_until_upgraded_keeping_its_data(db_url: str, legac
         == {t: rows for t, rows in old.items() if t not in ("meta", "alembic_version")}
     assert dict(new["meta"]) == {"schema_version": str(SCHEMA_VERSION), "lrlbench_version": "0.1.0"}
     assert new["alembic_version"] == [(migrate.head_revision(),)] and new["attempts"] == []
-    np.testing.assert_array_equal(store.p_matrix(1)[0], [12.5, np.nan, np.nan])
+    np.testing.assert_array_equal(results.final_matrices(store, 1)[1][0], [12.5, np.nan, np.nan])
     # The upgraded database works: the old job is claimed (its lease long expired) and resumes.
     job = store.claim_job(1, "w", LEASE)
     assert job is not None and (job.attempt, job.checkpoint) == (2, "ckpt/job1.pt")
@@ -224,7 +233,8 @@ def test_db_commands(db_url: str) -> None:
     info = subprocess.run([sys.executable, "-m", "lrlbench", "db", "info", "--db", db_url],
                           capture_output=True, text=True, env={**os.environ, "COLUMNS": "200"})
     assert info.returncode == 0, info.stderr
-    assert "older: run `lrlbench db upgrade" in info.stdout and "0001 (head 0002)" in info.stdout
+    assert "older: run `lrlbench db upgrade" in info.stdout
+    assert f"0001 (head {migrate.head_revision()})" in info.stdout
     assert dump(db_url) == before
     refused = subprocess.run([sys.executable, "-m", "lrlbench", "status", "--db", db_url],
                              capture_output=True, text=True, env={**os.environ, "COLUMNS": "200"})
@@ -232,7 +242,7 @@ def test_db_commands(db_url: str) -> None:
     assert dump(db_url) == before
     up = subprocess.run([sys.executable, "-m", "lrlbench", "db", "upgrade", "--db", db_url],
                         capture_output=True, text=True, env={**os.environ, "COLUMNS": "200"})
-    assert up.returncode == 0 and "upgraded from schema 1 to 2" in up.stdout
+    assert up.returncode == 0 and f"upgraded from schema 1 to {SCHEMA_VERSION}" in up.stdout
     assert Store(db_url).info()["state"] == "current"
 
 
@@ -302,12 +312,12 @@ def test_replayed_writes_stored_once(store: Store) -> None:
     batch = [final_row(0, 0, 10.0), final_row(0, 1, -5.0)]
     assert store.write_evaluations(job.id, job.attempt, batch)
     assert store.write_evaluations(job.id, job.attempt, [*batch, final_row(1, 1, 7.0)])
-    assert store.count_rows("evaluations") == 3
+    assert count(store.url, "evaluations") == 3
     logs = [TrainRow(step, 0, {"critic_loss": 0.5}) for step in (1000, 2000)]
     assert store.write_train_log(job.id, job.attempt, logs)
     assert store.write_train_log(job.id, job.attempt, logs)
-    assert store.count_rows("train_log") == 2
-    p = store.p_matrix(job.id)
+    assert count(store.url, "train_log") == 2
+    p = results.final_matrices(store, eid)[job.id]
     expected = np.full((3, 3), np.nan)
     expected[0, 0], expected[0, 1], expected[1, 1] = 10.0, -5.0, 7.0
     np.testing.assert_array_equal(p, expected)
@@ -344,7 +354,7 @@ def test_expired_lease_reclaimed_and_zombie_fenced(db_url: str, store: Store) ->
     assert not a.finish_job(old.id, old.attempt)
     assert not a.release_job(old.id, old.attempt)
     assert store.jobs(eid) == before
-    assert (store.count_rows("evaluations"), store.count_rows("train_log")) == (1, 0)
+    assert (count(db_url, "evaluations"), count(db_url, "train_log")) == (1, 0)
     assert before[0].worker == "worker-b" and before[0].state == JobState.RUNNING
     assert [(x.attempt, x.worker, x.checkpoint) for x in store.attempts(old.id)] == [
         (1, "worker-a", None), (2, "worker-b", "ckpt/task0.pt")]
@@ -444,12 +454,10 @@ def test_concurrent_workers_claim_each_job_once(store: Store, db_url: str,
     claims = [c for _, claimed, _ in outcomes for c in claimed]
     assert sorted(claims) == [(j.id, 1) for j in store.jobs(eid)]
     assert {j.state for j in store.jobs(eid)} == {JobState.DONE}
-    assert store.count_rows("evaluations") == N_JOBS
+    assert count(db_url, "evaluations") == N_JOBS
     assert store.experiment_names() == ["e", "race"]
-    assert store.count_rows("attempts") == N_JOBS
-    fresh_store = Store(fresh)
-    assert fresh_store.count_rows("meta") == 2
-    fresh_store.close()
+    assert count(db_url, "attempts") == N_JOBS
+    assert count(fresh, "meta") == 2
 
 
 # -- experiments --------------------------------------------------------------------------------
@@ -492,12 +500,107 @@ def test_unknown_experiment_names_the_existing(store: Store) -> None:
     assert store.latest_experiment() == "exp-b"
 
 
+def test_database_id_is_the_databases_own_and_stable(db_url: str,
+                                                    new_db_url: Callable[[], str]) -> None:
+    """What a checkpoint says it belongs to: made once, the same through every Store."""
+    first = Store(db_url)
+    first.init_schema()
+    made = first.database_id()
+    assert re.fullmatch("[0-9a-f]{32}", made) and first.database_id() == made
+    first.close()
+    assert Store(db_url).database_id() == made
+    other = Store(new_db_url())
+    other.init_schema()
+    assert other.database_id() != made
+    other.close()
+
+
 def test_provenance_collected_from_this_environment() -> None:
     prov = Provenance.collect()
     assert prov.versions["lrlbench"] == lrlbench.__version__ and "sqlalchemy" in prov.versions
     assert prov.host
     if prov.git_sha is not None:  # imported from a git checkout
         assert re.fullmatch("[0-9a-f]{40}", prov.git_sha)
+
+
+# -- provenance per attempt (schema 3) ------------------------------------------------------
+
+def fake_provenance(sha: str, **changes: Any) -> AttemptProvenance:
+    """What another checkout or machine would have recorded."""
+    return replace(AttemptProvenance.collect(device="cpu", precision="fp32"), git_sha=sha * 40,
+                   dirty=False, **changes)
+
+
+def test_every_attempt_records_what_computed_it(store: Store) -> None:
+    eid = store.get_or_create_experiment("e", {"sac": {"device": "cuda", "precision": "bf16"}},
+                                         provenance=PROV)
+    store.add_jobs(eid, specs(3))
+    first = store.claim_job(eid, "w", LEASE)
+    resolved = store.claim_job(eid, "w", LEASE, device="cuda:1", precision="fp32")
+    faked = store.claim_job(eid, "w", LEASE, provenance=fake_provenance("a", host="elsewhere"))
+    assert first is not None and resolved is not None and faked is not None
+    (mine,) = store.attempts(first.id)
+    here = AttemptProvenance.collect()
+    assert mine.provenance == replace(here, device="cuda", precision="bf16")  # from the config
+    assert mine.provenance.lrlbench_version == lrlbench.__version__ and mine.provenance.cpu
+    assert mine.provenance.torch_version and mine.provenance.numpy_version
+    assert store.attempts(resolved.id)[0].provenance.device == "cuda:1"
+    other = store.attempts(faked.id)[0].provenance
+    assert (other.revision, other.host, other.device) == ("a" * 8, "elsewhere", "cpu")
+    assert store.finish_job(faked.id, faked.attempt)
+    by_id = {j.id: j.provenance for j in store.result_jobs(eid)}
+    assert by_id[faked.id] == other
+    store.release_job(first.id, first.attempt)
+    again = store.claim_job(eid, "w2", LEASE, job_id=first.id,
+                            provenance=fake_provenance("b"))
+    assert again is not None
+    assert {j.id: j.provenance.revision for j in store.result_jobs(eid)}[first.id] == "b" * 8
+
+
+def schema_2_database(url: str) -> dict[str, list[tuple]]:
+    """A database as lrlbench wrote it at schema 2: one finished job, its attempt without
+    provenance, one job never claimed."""
+    schema_1_database(url, legacy=False)
+    engine = create_engine(url)
+    with engine.begin() as conn:
+        migrate.upgrade(conn, "0002")
+        conn.execute(text("UPDATE jobs SET state = 'done', lease_expires_at = NULL"))
+        conn.execute(text("UPDATE experiments SET config_json = "
+                          """'{"sac": {"steps_per_task": 320}}'"""))
+        conn.execute(text("INSERT INTO attempts (job_id, attempt, worker, claimed_at) VALUES "
+                          "(1, 1, 'old-host:1', '2025-01-01 00:00:00')"))
+        conn.execute(text("INSERT INTO jobs (id, experiment_id, method, order_id, order_json, "
+                          "seed, state, attempt, task_index, step) VALUES (2, 1, 'sac', "
+                          "'forward', '[\"T0\"]', 1, 'pending', 0, 0, 0)"))
+    engine.dispose()
+    return dump(url)
+
+
+def test_schema_2_upgrades_with_its_provenance_unknown_not_today(db_url: str) -> None:
+    old = schema_2_database(db_url)
+    store = Store(db_url)
+    assert store.upgrade() == (2, SCHEMA_VERSION)
+    new = dump(db_url)
+    assert {t: r for t, r in new.items() if t not in ("meta", "alembic_version", "attempts")} \
+        == {t: r for t, r in old.items() if t not in ("meta", "alembic_version", "attempts")}
+    ((*kept, lrlbench_version, sha, dirty, torch, mujoco, numpy, host, cpu, device,
+      precision),) = new["attempts"]
+    assert tuple(kept) == old["attempts"][0]
+    assert (lrlbench_version, sha, dirty, torch, mujoco, numpy, host, cpu, device,
+            precision) == (None,) * 10
+    done, never = store.result_jobs(1)
+    assert done.provenance is not None and not done.provenance.known
+    assert done.provenance.revision == "unknown" and never.provenance is None
+    info = subprocess.run([sys.executable, "-m", "lrlbench", "db", "info", "--db", db_url],
+                          capture_output=True, text=True, env={**os.environ, "COLUMNS": "200"})
+    assert info.returncode == 0, info.stderr
+    assert re.search(r"revisions of old\s+unknown \(1 job\)", info.stdout)
+    status = subprocess.run([sys.executable, "-m", "lrlbench", "status", "--db", db_url],
+                            capture_output=True, text=True, env={**os.environ, "COLUMNS": "200"})
+    assert status.returncode == 0, status.stderr
+    lines = [line.split("│") for line in status.stdout.splitlines() if "forward" in line]
+    assert [cells[6].strip() for cells in lines] == ["unknown", "-"]
+    store.close()
 
 
 # -- PostgreSQL only --------------------------------------------------------------------------

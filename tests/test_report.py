@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
+from dataclasses import replace
 from datetime import UTC, datetime
 from io import StringIO
 from pathlib import Path
@@ -20,7 +21,8 @@ from typer.testing import CliRunner
 from lrlbench import metrics
 from lrlbench.cli.common import UserError
 from lrlbench.cli.report import report
-from lrlbench.db import EvalRow, JobSpec, Provenance, Store
+from lrlbench.db import AttemptProvenance, EvalRow, JobSpec, Provenance, Store
+from lrlbench.db.provenance import mixture_note
 from lrlbench.report.figures import figure, figure_note, save_figure
 from lrlbench.report.frames import ReportError, load_results
 from lrlbench.report.tables import method_table, render
@@ -40,14 +42,14 @@ def _rows(kind: str, i: int, step: int, order: Sequence[str], returns: Sequence[
 def add_job(store: Store, exp: int, method: str, order_id: str, order: Sequence[str],
             seed: int, *, p: np.ndarray | None = None, initial: Sequence[float] | None = None,
             success: np.ndarray | None = None, state: str = "done", rows: int | None = None,
-            trains: bool = True) -> None:
+            trains: bool = True, provenance: AttemptProvenance | None = None) -> None:
     """One job through the Store as a worker writes it: initial, then per task a periodic
     evaluation halfway (the mean of the neighbouring finals) and the final one; `rows` stops
     after that many tasks (a running job), state 'failed' fails it, 'pending' leaves it."""
     store.add_jobs(exp, [JobSpec(method, order_id, tuple(order), seed)])
     if state == "pending":
         return
-    job = store.claim_job(exp, "w", 60.0)
+    job = store.claim_job(exp, "w", 60.0, provenance=provenance)
     assert job is not None and job.method == method and job.seed == seed
     k = len(order)
     b = np.asarray(initial if initial is not None else np.zeros(k))
@@ -410,3 +412,76 @@ def test_cli_errors(url: str, tmp_path: Path, args: list[str], message: str) -> 
     result = run_cli(*(a.format(**values) for a in args))
     assert message in user_error(result)
     assert not (tmp_path / "none.sqlite").exists()  # a report never creates a database
+
+
+# -- provenance: jobs computed by different code or setups -------------------------------------
+
+def made_by(sha: str, **changes: object) -> AttemptProvenance:
+    """A faked attempt provenance: another revision (or machine, device, ...)."""
+    return replace(AttemptProvenance("0.2.0", sha * 40, False, "2.5.0", "3.2.0", "2.1.0",
+                                     "host-a", "CPU X", "cpu", "fp32"), **changes)
+
+
+@pytest.fixture(scope="module")
+def two_revisions(tmp_path_factory: pytest.TempPathFactory) -> str:
+    """Three complete sac runs by revision aaaaaaaa and one by bbbbbbbb (on a GPU)."""
+    url = f"sqlite:///{tmp_path_factory.mktemp('provenance') / 'runs.sqlite'}"
+    store = Store(url)
+    store.init_schema()
+    exp = store.get_or_create_experiment("code", {"sac": {"steps_per_task": STEPS}},
+                                         provenance=PROV)
+    for seed in range(3):
+        add_job(store, exp, "sac", "forward", FORWARD, seed, p=SAC_FWD, provenance=made_by("a"))
+    add_job(store, exp, "sac", "forward", FORWARD, 3, p=SAC_FWD,
+            provenance=made_by("b", device="cuda:0"))
+    add_job(store, exp, "l2", "forward", FORWARD, 0, p=L2, provenance=made_by("a"))
+    store.close()
+    return url
+
+
+MIXED = ("jobs computed by 2 code revisions: aaaaaaaa (4 jobs), bbbbbbbb (1 job); "
+         "2 devices: cpu (4 jobs), cuda:0 (1 job)")
+
+
+def test_table_notes_jobs_of_two_revisions_with_counts(two_revisions: str) -> None:
+    results = load_results(two_revisions)
+    table = method_table(results)
+    assert table.note is None and table.provenance == MIXED
+    assert method_table(results, ["l2"]).provenance is None  # one revision among l2's jobs
+    assert MIXED in render(table, "md") and json.loads(render(table, "json"))["provenance"] == MIXED
+    with pytest.raises(ReportError) as excinfo:
+        method_table(results, strict=True)
+    assert "\n" not in str(excinfo.value) and MIXED in str(excinfo.value)
+
+
+def test_figures_note_jobs_of_two_revisions(two_revisions: str, tmp_path: Path) -> None:
+    results = load_results(two_revisions)
+    for name in ("2", "3", "4", "matrix"):
+        assert MIXED in figure_note(figure(name, results)), name
+        with pytest.raises(ReportError, match="--strict"):
+            figure(name, results, strict=True)
+
+
+def test_cli_strict_refuses_mixed_code_in_one_line(two_revisions: str, tmp_path: Path) -> None:
+    result = run_cli("--table", "--db", two_revisions)
+    assert result.exit_code == 0, result.output
+    assert MIXED in " ".join(result.stdout.split())  # the rich table's caption
+    result = run_cli("--table", "--db", two_revisions, "--format", "csv")
+    assert result.exit_code == 0 and f"note: {MIXED}" in " ".join(result.stderr.split())
+    out = tmp_path / "t.csv"
+    for args in (["--table", "--out", str(out)], ["--fig", "2", "--out", str(tmp_path / "f.png")]):
+        result = run_cli(*args, "--db", two_revisions, "--strict")
+        message = user_error(result)
+        assert message.startswith("--strict: ") and "aaaaaaaa (4 jobs), bbbbbbbb (1 job)" in message
+    assert not out.exists() and not (tmp_path / "f.png").exists()
+
+
+def test_mixture_note_names_dirty_trees_machines_and_unknown() -> None:
+    a, dirty = made_by("a"), made_by("a", dirty=True)
+    assert mixture_note([a, a]) is None and mixture_note([AttemptProvenance()] * 2) is None
+    assert mixture_note([dirty, dirty]) == "jobs computed by a dirty tree: aaaaaaaa+dirty (2 jobs)"
+    assert mixture_note([a, made_by("a", host="host-b", precision="bf16")]) == (
+        "jobs computed by 2 machines: host-a (1 job), host-b (1 job); "
+        "2 precisions: fp32 (1 job), bf16 (1 job)")
+    assert mixture_note([a, AttemptProvenance()]).startswith(
+        "jobs computed by 2 code revisions: aaaaaaaa (1 job), unknown (1 job)")

@@ -15,7 +15,8 @@ app = typer.Typer(help="The results database: schema upgrades and information.",
 @app.command()
 def upgrade(db: DbOption = DEFAULT_DB) -> None:
     """Migrate the database to this lrlbench's schema (an SQLite file is backed up first)."""
-    from lrlbench.db.store import DatabaseError, Store
+    from lrlbench.db import DatabaseError, Store
+    from lrlbench.db.schema import backup_path
 
     try:
         store = Store(db_url(db))
@@ -27,19 +28,26 @@ def upgrade(db: DbOption = DEFAULT_DB) -> None:
     elif before is None:
         console.print(f"{store.display_url}: created at schema {after}", highlight=False)
     else:
-        backup = " (backup: " + store.url.removeprefix("sqlite:///") + f".schema{before}.bak)" \
-            if store.backend == "sqlite" else ""
-        console.print(f"{store.display_url}: upgraded from schema {before} to {after}{backup}",
-                      highlight=False)
+        backup = backup_path(store, before)
+        console.print(f"{store.display_url}: upgraded from schema {before} to {after}"
+                      + (f" (backup: {backup})" if backup else ""), highlight=False)
 
 
 @app.command()
 def info(db: DbOption = DEFAULT_DB) -> None:
-    """Schema version, server, and package versions of a results database (changes nothing)."""
-    from lrlbench.db.store import DatabaseError, Store
+    """Schema version, server, package versions, and the code revisions that computed each
+    experiment's jobs (changes nothing)."""
+    from lrlbench.db import SCHEMA_VERSION, DatabaseError, Store
+    from lrlbench.db.provenance import counted
 
     try:
-        details = Store(db_url(db)).info()
+        store = Store(db_url(db))
+        details = store.info()
+        if store.schema_version() == SCHEMA_VERSION:  # older: revisions only after upgrade
+            for name in store.experiment_names():
+                jobs = store.result_jobs(store.experiment_id(name))
+                revisions = counted(j.provenance.revision for j in jobs if j.provenance)
+                details[f"revisions of {name}"] = revisions or "no job run yet"
     except DatabaseError as e:
         raise UserError(str(e)) from None
     table = Table(show_header=False, box=None)

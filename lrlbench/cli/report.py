@@ -1,7 +1,8 @@
 """`lrlbench report`: Table 1 or one of Figs. 2–4 (or the p[i, j] matrix) from the database.
 
 Read-only: the database is never created or modified. Everything that leaves nothing to show
-(no database, no experiment, no complete run, mixed numbers of tasks) is a one-line UserError.
+(no database, no experiment, no complete run, mixed numbers of tasks; with --strict, jobs of
+mixed code or setups) is a one-line UserError.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from lrlbench.cli.run import DEFAULT_DB, DbOption, db_url
 
 if TYPE_CHECKING:
     from lrlbench.report.frames import Results
+
 
 def report(
     table: Annotated[bool, typer.Option("--table", help="Table 1: P per method (mean, std, "
@@ -38,6 +40,9 @@ def report(
         "--out", help="Write here (table: any file; figure: .png, .svg or .pdf, default "
         "figN.png).", dir_okay=False)] = None,
     db: DbOption = DEFAULT_DB,
+    strict: Annotated[bool, typer.Option(
+        "--strict", help="Refuse (exit 2) to aggregate jobs computed by more than one code "
+        "revision, a dirty tree, or on different machines, devices or precisions.")] = False,
 ) -> None:
     """Table 1 or one figure of an experiment; works on partial results."""
     from lrlbench.report.figures import FIGURES, check_path
@@ -61,18 +66,18 @@ def report(
             out = check_path(out or Path("matrix.png" if fig == "matrix" else f"fig{fig}.png"))
         results = load_results(db_url(db), experiment, periodic=fig == "3")
         if fig is not None:
-            _figure(results, methods, order, fig, out)
+            _figure(results, methods, order, fig, out, strict)
         else:
-            _table(results, methods, order, fmt, out)
+            _table(results, methods, order, fmt, out, strict)
     except ReportError as e:
         raise UserError(str(e)) from None
 
 
 def _table(results: Results, methods: list[str] | None, order: str | None, fmt: str,
-           out: Path | None) -> None:
+           out: Path | None, strict: bool) -> None:
     from lrlbench.report.tables import method_table, render, rich_table
 
-    t = method_table(results, methods, order)
+    t = method_table(results, methods, order, strict=strict)
     if fmt == "rich":
         if out is None:
             console.print(rich_table(t))
@@ -83,21 +88,22 @@ def _table(results: Results, methods: list[str] | None, order: str | None, fmt: 
         text = render(t, fmt)
         if out is None:
             typer.echo(text, nl=False)
-            if t.note and fmt in ("csv", "json"):  # keep stdout parseable
-                console_err.print(f"note: {t.note}", highlight=False, soft_wrap=True)
+            if fmt in ("csv", "json"):  # keep stdout parseable
+                for note in t.notes:
+                    console_err.print(f"note: {note}", highlight=False, soft_wrap=True)
             return
         out.write_text(text)
     console.print(f"wrote {out} (table, {len(t.frame)} method(s), K = {t.k})",
                   highlight=False, soft_wrap=True)
-    if t.note:
-        console.print(f"note: {t.note}", highlight=False, soft_wrap=True)
+    for note in t.notes:
+        console.print(f"note: {note}", highlight=False, soft_wrap=True)
 
 
 def _figure(results: Results, methods: list[str] | None, order: str | None, name: str,
-            path: Path) -> None:
+            path: Path, strict: bool) -> None:
     from lrlbench.report.figures import figure, figure_note, save_figure
 
-    drawn = figure(name, results, methods, order)
+    drawn = figure(name, results, methods, order, strict=strict)
     save_figure(drawn, path)
     panels = sum(ax.get_label() != "<colorbar>" for ax in drawn.axes)
     label = "the matrix" if name == "matrix" else f"Fig. {name}"

@@ -16,7 +16,7 @@ from rich.table import Table
 from lrlbench.cli.common import SuiteOption, UserError, console, load_suite_or_fail
 
 if TYPE_CHECKING:
-    from lrlbench.db.store import Store
+    from lrlbench.db import ExperimentRow, Store
     from lrlbench.runner.experiment import Protocol
     from lrlbench.runner.ray_executor import RayCluster
 
@@ -43,7 +43,11 @@ EXECUTORS = ("local", "ray")
 
 
 def db_url(db: str) -> str:
-    return db if "://" in db else f"sqlite:///{db}"
+    """`--db` as a URL (`lrlbench.db.connection.database_url`, imported here: --help stays
+    fast)."""
+    from lrlbench.db.connection import database_url
+
+    return database_url(db)
 
 
 def checkpoint_dir(url: str, experiment: str, root: Path | None = None) -> Path:
@@ -51,21 +55,23 @@ def checkpoint_dir(url: str, experiment: str, root: Path | None = None) -> Path:
     working directory; one subfolder per experiment, as an absolute path (jobs store it)."""
     if root is not None:
         return (root / experiment).resolve()
-    if url.startswith("sqlite:///"):
-        db_path = Path(url.removeprefix("sqlite:///"))
+    from lrlbench.db.connection import sqlite_file
+
+    db_path = sqlite_file(url)
+    if db_path is not None:
         return (db_path.with_name(db_path.name + ".checkpoints") / experiment).resolve()
     return (Path("lrlbench-checkpoints") / experiment).resolve()
 
 
-def open_store(url: str) -> Store:
-    from lrlbench.db.store import DatabaseError, Store
+def _open(url: str) -> Store:
+    """`lrlbench.db.open_store` (the schema created if the database is empty), its one-line
+    errors as UserErrors."""
+    from lrlbench.db import StoreError, open_store
 
     try:
-        store = Store(url)
-        store.init_schema()
-    except DatabaseError as e:
+        return open_store(url)
+    except StoreError as e:
         raise UserError(str(e)) from None
-    return store
 
 
 def _split(value: str | None) -> list[str] | None:
@@ -128,7 +134,7 @@ def run(
         raise UserError(str(e)) from None
     url = db_url(db)
     with launch.connect(url) as cluster:
-        store = open_store(url)
+        store = _open(url)
         name = experiment or f"{preset}-{protocol.config_hash()[:8]}"
         exp_id = _experiment(store, name, protocol, force)
         added = store.add_jobs(exp_id, grid.jobs())
@@ -149,30 +155,38 @@ def resume(
     ray_address: RayAddressOption = None,
     cpus_per_job: CpusPerJobOption = 1,
     checkpoints: CheckpointDirOption = None,
+    require_same_code: Annotated[bool, typer.Option(
+        "--require-same-code", help="Refuse (exit 2, nothing written) when finished jobs were "
+        "computed by another code revision or an uncommitted tree.")] = False,
 ) -> None:
     """Continue every unfinished job of an experiment from its last checkpoint."""
     import dataclasses
 
+    from lrlbench.db import JobState
     from lrlbench.runner.checkpoint import CheckpointError, load
-    from lrlbench.runner.experiment import Protocol
+    from lrlbench.runner.experiment import ExperimentError, Protocol
 
     launch = Launch.check(executor, ray_address, cpus_per_job, workers, checkpoints)
     url = db_url(db)
-    store = open_store(url)
-    name, exp_id = _named_experiment(store, url, experiment)
-    stored = store.experiment_config(exp_id)
+    store = _open(url)
+    found = _named_experiment(store, experiment)
+    name, exp_id, stored = found.name, found.id, found.config
     suite_path = stored["suite"]["path"]
     suite = load_suite_or_fail(None if suite_path == "dclaw10.toml" else Path(suite_path))
-    protocol = dataclasses.replace(Protocol.from_dict(stored, suite),
-                                   lease_seconds=lease_seconds)
+    try:
+        protocol = dataclasses.replace(Protocol.from_dict(stored, suite),
+                                       lease_seconds=lease_seconds)
+    except ExperimentError as e:
+        raise UserError(str(e)) from None
     if protocol.config_hash() != store.experiment_hash(exp_id) and not force:
         raise UserError(f"the settings of experiment {name!r} changed since it started "
                         f"(suite file {suite_path} or lrlbench defaults); resume with --force "
                         "to continue with the new ones")
+    _check_code(store, exp_id, name, require_same_code)
     if retry_failed:
         console.print(f"{store.retry_failed(exp_id)} failed job(s) back to pending")
     for job in store.jobs(exp_id):
-        if job.state in ("pending", "running") and job.checkpoint \
+        if job.state in (JobState.PENDING, JobState.RUNNING) and job.checkpoint \
                 and Path(job.checkpoint).exists():
             try:
                 load(Path(job.checkpoint))
@@ -182,17 +196,34 @@ def resume(
         _execute(store, url, exp_id, name, protocol, launch, cluster)
 
 
-def _named_experiment(store: Store, url: str, experiment: str | None) -> tuple[str, int]:
-    """The named experiment, or the latest one, with its id."""
-    from lrlbench.db.store import UnknownExperimentError
+def _named_experiment(store: Store, experiment: str | None) -> ExperimentRow:
+    """The named experiment, or the latest one (`Store.find_experiment`)."""
+    from lrlbench.db import UnknownExperimentError
 
-    name = experiment or store.latest_experiment()
-    if name is None:
-        raise UserError(f"no experiment in {url}; start one with lrlbench run")
     try:
-        return name, store.experiment_id(name)
+        return store.find_experiment(experiment)
     except UnknownExperimentError as e:
         raise UserError(str(e)) from None
+
+
+def _check_code(store: Store, exp_id: int, name: str, refuse: bool) -> None:
+    """Say in one line (refuse: a UserError) when finished jobs were computed by another
+    revision than this lrlbench's, or by an uncommitted tree, or by unknown code."""
+    from lrlbench.db import AttemptProvenance, JobState
+    from lrlbench.db.provenance import counted
+
+    here = AttemptProvenance.collect().revision
+    other = [j.provenance.revision for j in store.result_jobs(exp_id)
+             if j.state == JobState.DONE and j.provenance is not None
+             and (j.provenance.revision != here or j.provenance.dirty)]
+    if not other:
+        return
+    message = (f"{len(other)} finished job(s) of experiment {name!r} were computed by other or "
+               f"uncommitted code ({counted(other)}); this lrlbench is {here}")
+    if refuse:
+        raise UserError(f"{message}; --require-same-code refuses to add results to them")
+    console.print(f"[yellow]note:[/] {message}; resuming (--require-same-code refuses)",
+                  highlight=False, soft_wrap=True)
 
 
 def _experiment(store: Store, name: str, protocol: Protocol, force: bool) -> int:
@@ -256,7 +287,10 @@ class Launch:
 
 def _execute(store: Store, url: str, exp_id: int, name: str, protocol: Protocol,
              launch: Launch, cluster: RayCluster | None) -> None:
-    unfinished = [j for j in store.jobs(exp_id) if j.state in ("pending", "running")]
+    from lrlbench.db import JobState
+
+    unfinished = [j for j in store.jobs(exp_id) if j.state in (JobState.PENDING,
+                                                                JobState.RUNNING)]
     if not unfinished:
         console.print("nothing to do: every job of this experiment has finished")
         _summary(store, exp_id)
@@ -280,38 +314,49 @@ def _execute(store: Store, url: str, exp_id: int, name: str, protocol: Protocol,
 
 
 def _summary(store: Store, exp_id: int) -> None:
+    from lrlbench.db import JobState
+
     jobs = store.jobs(exp_id)
-    counts = {s: sum(j.state == s for j in jobs) for s in ("done", "failed", "running",
-                                                             "pending")}
-    console.print(", ".join(f"{v} {k}" for k, v in counts.items() if v) or "no jobs")
+    counts = {s: sum(j.state == s for j in jobs) for s in (JobState.DONE, JobState.FAILED,
+                                                             JobState.RUNNING, JobState.PENDING)}
+    console.print(", ".join(f"{v} {k.value}" for k, v in counts.items() if v) or "no jobs")
 
 
 def status(
     experiment: ExperimentOption = None,
     db: DbOption = DEFAULT_DB,
 ) -> None:
-    """Table of an experiment's jobs: state, progress, speed, ETA, heartbeat, error."""
-    url = db_url(db)
-    store = open_store(url)
-    name, exp_id = _named_experiment(store, url, experiment)
-    steps = store.experiment_config(exp_id)["sac"]["steps_per_task"]
-    table = Table(title=f"experiment {name}")
-    for col in ("job", "method", "order", "seed", "state", "task", "step", "steps/s", "ETA",
-                "heartbeat", "error"):
+    """Table of an experiment's jobs: state, revision, progress, speed, ETA, heartbeat, error.
+
+    A job's revision is that of the attempt that finished it (while unfinished, of its latest
+    claim): short sha, `+dirty` for an uncommitted tree, 'unknown' before lrlbench recorded it.
+    """
+    from lrlbench.db import JobState
+
+    store = _open(db_url(db))
+    found = _named_experiment(store, experiment)
+    steps = found.steps_per_task
+    table = Table(title=f"experiment {found.name}")
+    for col in ("job", "method", "order", "seed", "state", "revision", "task", "step", "steps/s",
+                "ETA", "heartbeat", "error"):
         table.add_column(col)
+    provenance = {j.id: j.provenance for j in store.result_jobs(found.id)}
     now = store.now()  # heartbeats were stamped on this clock, whichever host wrote them
-    for j in store.jobs(exp_id):
+    for j in store.jobs(found.id):
         k = len(j.order)
         total = steps * k
         eta = "-"
-        if j.state == "running" and j.steps_per_s:
+        if j.state == JobState.RUNNING and j.steps_per_s:
             eta = f"{(total - (j.step or 0)) / j.steps_per_s / 60:.0f} min"
         beat = "-"
         if j.heartbeat_at is not None:
             beat = f"{(now - j.heartbeat_at).total_seconds():.0f} s ago"
         error = (j.error or "").splitlines()[0][:60] if j.error else ""
-        table.add_row(str(j.id), j.method, j.order_id, str(j.seed), j.state,
-                      f"{min(j.task_index + 1, k)}/{k}" if j.state != "pending" else f"0/{k}",
+        prov = provenance.get(j.id)
+        table.add_row(str(j.id), j.method, j.order_id, str(j.seed), j.state.value,
+                      "-" if prov is None else prov.revision,
+                      f"{min(j.task_index + 1, k)}/{k}" if j.state != JobState.PENDING
+                      else f"0/{k}",
                       str(j.step or 0), f"{j.steps_per_s or 0:.0f}", eta, beat, error)
     console.print(table)
-    _summary(store, exp_id)
+    _summary(store, found.id)

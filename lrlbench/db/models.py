@@ -25,7 +25,7 @@ from sqlalchemy import (
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 # Bump with every migration in lrlbench/db/migrations/versions (revision "000N" is schema N).
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 # The natural keys; the stores' on-conflict clauses name the same columns.
 JOB_KEY = ("experiment_id", "method", "order_id", "seed")
@@ -157,7 +157,8 @@ class TrainLog(Base):
 
 class Attempt(Base):
     """One claim of a job (schema 2): who ran which attempt and when, so a job that moved
-    between workers or cluster nodes (a crash, a Ray retry, a resume) shows its history."""
+    between workers or cluster nodes (a crash, a Ray retry, a resume) shows its history, and
+    (schema 3) which code, libraries, machine, device and precision it ran with."""
 
     __tablename__ = "attempts"
     __table_args__ = (UniqueConstraint(*ATTEMPT_KEY, name="uq_attempts_key"),)
@@ -168,3 +169,14 @@ class Attempt(Base):
     worker: Mapped[str] = mapped_column(String(255))
     claimed_at: Mapped[datetime] = mapped_column(UTCDateTime)
     checkpoint: Mapped[str | None] = mapped_column(Text)  # what it resumed from; None: start
+    # Schema 3: what computed the attempt (`provenance.AttemptProvenance`); NULL = unknown.
+    lrlbench_version: Mapped[str | None] = mapped_column(String(32))
+    git_sha: Mapped[str | None] = mapped_column(String(40))
+    dirty: Mapped[bool | None]
+    torch_version: Mapped[str | None] = mapped_column(String(64))
+    mujoco_version: Mapped[str | None] = mapped_column(String(64))
+    numpy_version: Mapped[str | None] = mapped_column(String(64))
+    host: Mapped[str | None] = mapped_column(String(255))
+    cpu: Mapped[str | None] = mapped_column(String(255))
+    device: Mapped[str | None] = mapped_column(String(32))
+    precision: Mapped[str | None] = mapped_column(String(16))

@@ -1,6 +1,10 @@
 """Reports from the results database: Table 1 and Figs. 2–4 of Yang et al. (CoRL 2021).
 
-`frames` reads an experiment into pandas, `tables` computes and renders Table 1, `figures`
-draws the figures; `lrlbench.metrics` holds the metric definitions. Nothing is imported here,
-so `import lrlbench.report.frames` does not pay for matplotlib.
+This package owns turning stored results into what a reader sees, and reads them only through
+`lrlbench.db.results` (which owns the rules: which experiment, which row wins, which code made
+a job). `frames` holds one experiment's selection (jobs as a DataFrame, the end-of-task arrays,
+the report's conventions of complete and unfinished jobs, and the notes on excluded jobs and
+mixed provenance), `tables` computes and renders Table 1, `figures` draws the figures; the
+metric definitions are `lrlbench.metrics`. Nothing is imported here, so `import
+lrlbench.report.frames` does not pay for matplotlib.
 """

@@ -5,7 +5,8 @@ its colour whatever `--algo` shows (oracle black, random grey, the others tab10 
 grey, in category order) and Fig. 2 finds its Oracle and Random references even when they
 are not selected. Figures are built on `matplotlib.figure.Figure` directly: no GUI backend and
 no global pyplot state; `save_figure` renders through Agg (PNG) or the vector backends (SVG,
-PDF). Caveats (excluded or unfinished jobs, the order shown) are written under each figure.
+PDF). Caveats (excluded or unfinished jobs, the order shown, jobs computed by mixed code or
+setups) are written under each figure.
 
 - Fig. 2 (`figure_final_per_task`): a panel per method, bars of p[K−1, j] per task id (mean
   over complete runs, error bar = std), Oracle and Random drawn over them as references.
@@ -108,17 +109,13 @@ def _steps(x: float, _pos: int) -> str:
 
 def _final_returns(results: Results) -> pd.DataFrame:
     """p[K−1, j] of every complete run, long: method, order_id, job_id, task_id, value."""
-    ids = results.complete_ids()
-    if ids.size == 0:
-        note = results.exclusion_note(partial=False)
-        raise ReportError(f"no complete job in experiment {results.experiment!r} yet"
-                          + (f" ({note})" if note else ""))
-    finals = results.only(ids).finals(ids)
+    complete = results.complete()
+    finals = complete.finals()
     k = finals.p.shape[-1]
-    jobs = results.jobs.loc[ids]
+    jobs = complete.jobs
     return pd.DataFrame({"method": np.repeat(jobs.method.to_numpy(), k),
                          "order_id": np.repeat(jobs.order_id.to_numpy(), k),
-                         "job_id": np.repeat(ids, k), "task_id": finals.task_ids.ravel(),
+                         "job_id": np.repeat(finals.job_ids, k), "task_id": finals.task_ids.ravel(),
                          "value": finals.p[:, -1, :].ravel()})
 
 
@@ -128,7 +125,7 @@ def _task_axis(results: Results) -> list[str]:
 
 
 def figure_final_per_task(results: Results, methods: Sequence[str] | None = None,
-                          order_id: str | None = None) -> Figure:
+                  order_id: str | None = None, *, strict: bool = False) -> Figure:
     """Fig. 2: final return on every task per method, Oracle and Random as references; all
     orders, or only `order_id`."""
     selected = results.select(methods, order_id)
@@ -137,6 +134,7 @@ def figure_final_per_task(results: Results, methods: Sequence[str] | None = None
     present = [r for r in REFERENCES if r in set(pool.jobs.method)]
     scope = pool.select(list(dict.fromkeys([*wanted, *present])))
     finals = _final_returns(scope)
+    provenance = scope.complete().provenance_note(strict=strict)
     stats = finals.groupby(["method", "task_id"]).value.agg(["mean", "std", "count"])
     done = set(stats.index.get_level_values("method"))
     chosen = [m for m in wanted if m in done]
@@ -175,7 +173,7 @@ def figure_final_per_task(results: Results, methods: Sequence[str] | None = None
     missing = [r for r in REFERENCES if r not in present]
     _note(fig, scope.exclusion_note(partial=False),
           f"no {' or '.join(missing)} runs in this experiment: reference(s) not drawn"
-          if missing else None)
+          if missing else None, provenance)
     return fig
 
 
@@ -203,10 +201,11 @@ def _drawable(results: Results, selected: Results
 
 
 def figure_curves(results: Results, methods: Sequence[str] | None = None,
-                  order_id: str | None = None) -> Figure:
+                  order_id: str | None = None, *, strict: bool = False) -> Figure:
     """Fig. 3: each task's return along training, a panel per task, for one order."""
     selected, order_note = _pick_order(results, methods, order_id)
     k, order_name, order, drawn = _drawable(results, selected)
+    provenance = drawn.provenance_note(strict=strict)
     ev = drawn.evaluations
     if ev.empty:
         raise ReportError(f"no selected job of order {order_name!r} in experiment "
@@ -251,15 +250,16 @@ def figure_curves(results: Results, methods: Sequence[str] | None = None,
     fig.suptitle(f"{results.experiment}: return on each task along training, order "
                  f"{order_name} (Fig. 3)\nshaded: the task's own training; "
                  f"dotted: task boundaries; bands: ± std over runs", fontsize=10)
-    _note(fig, selected.exclusion_note(partial=True), order_note)
+    _note(fig, selected.exclusion_note(partial=True), order_note, provenance)
     return fig
 
 
 def figure_orders(results: Results, methods: Sequence[str] | None = None,
-                  order_id: str | None = None) -> Figure:
+                  order_id: str | None = None, *, strict: bool = False) -> Figure:
     """Fig. 4: P per method, one bar per task order (mean over seeds, error bar = std)."""
     selected = results.select(methods, order_id)
     finals = _final_returns(selected)
+    provenance = selected.complete().provenance_note(strict=strict)
     per_run = finals.groupby(["method", "order_id", "job_id"]).value.mean().rename("P")
     stats = per_run.groupby(["method", "order_id"]).agg(["mean", "std", "count"])
     chosen = [m for m in selected.methods() if m in stats.index.get_level_values("method")]
@@ -279,16 +279,18 @@ def figure_orders(results: Results, methods: Sequence[str] | None = None,
     ax.legend(title="task order", fontsize=8)
     ax.set_title(f"{results.experiment}: P per method and task order (Fig. 4)")
     _note(fig, selected.exclusion_note(partial=False),
-          "one task order only: Fig. 4 compares orders" if len(orders) == 1 else None)
+          "one task order only: Fig. 4 compares orders" if len(orders) == 1 else None,
+          provenance)
     return fig
 
 
 def figure_matrix(results: Results, methods: Sequence[str] | None = None,
-                  order_id: str | None = None) -> Figure:
+                  order_id: str | None = None, *, strict: bool = False) -> Figure:
     """The mean p[i, j] heatmap per method for one order; unfinished runs count where they got."""
     selected, order_note = _pick_order(results, methods, order_id)
     k, order_name, order, drawn = _drawable(results, selected)
-    finals = drawn.finals(drawn.jobs.index.to_numpy())
+    provenance = drawn.provenance_note(strict=strict)
+    finals = drawn.finals()
     owners = drawn.jobs.method.to_numpy()
     means = {m: _nanmean(finals.p[owners == m]) for m in drawn.methods()}
     means = {m: v for m, v in means.items() if not np.isnan(v).all()}  # not started yet
@@ -315,7 +317,7 @@ def figure_matrix(results: Results, methods: Sequence[str] | None = None,
     fig.colorbar(image, ax=axes, label="mean return p[i, j]", shrink=0.8)
     fig.suptitle(f"{results.experiment}: p[i, j] per method, order "
                  f"{order_name} (grey: not evaluated yet)", fontsize=10)
-    _note(fig, selected.exclusion_note(partial=True), order_note)
+    _note(fig, selected.exclusion_note(partial=True), order_note, provenance)
     return fig
 
 
@@ -335,12 +337,13 @@ def _annotate(ax: Axes, mean: np.ndarray, vmin: float, vmax: float) -> None:
 
 
 def figure(name: str, results: Results, methods: Sequence[str] | None = None,
-           order_id: str | None = None) -> Figure:
+           order_id: str | None = None, *, strict: bool = False) -> Figure:
     """The figure the CLI's `--fig NAME` draws. `order_id` restricts Figs. 2 and 4 to one order
-    and chooses the order of Fig. 3 and the matrix (default: the experiment's first)."""
+    and chooses the order of Fig. 3 and the matrix (default: the experiment's first). Under it,
+    a note when its jobs were computed by mixed code or setups; strict: a ReportError."""
     draw = dict(zip(FIGURES, (figure_final_per_task, figure_curves, figure_orders,
                               figure_matrix), strict=True)).get(name)
     if draw is None:
         raise ReportError(f"unknown figure {name!r}; valid: {', '.join(FIGURES)}")
-    return draw(results, methods, order_id)
+    return draw(results, methods, order_id, strict=strict)
 

@@ -1,34 +1,29 @@
-"""The results database → pandas: one experiment's jobs and evaluations, read in two queries.
+"""One experiment's results as the report needs them: jobs as a DataFrame, end-of-task arrays.
 
-Reports read through the Store's read-only connection (a plain BEGIN), so a report taken while
-workers write never waits for, or blocks, their write lock. Nothing here writes: a missing
-SQLite file is reported, not created.
+Everything is read through `lrlbench.db.results.read_results`, which owns the rules (the
+experiment named or the latest, the latest of a twice-written evaluation wins, a job's
+provenance); nothing here writes, and a missing SQLite file is reported, not created.
 
 Conventions. A job is *complete* when it is done and has all K × K final evaluations; only
 complete jobs have a p[K−1] row, so only they enter the table and Figs. 2 and 4. Running and
 pending jobs are *unfinished*: Fig. 3 and the matrix draw them as far as they got, labelled
-incomplete. Failed jobs enter nothing. When a final evaluation (i, j) was written twice, the one
-at the latest global step wins, as in `Store.p_matrix`. The x position of an evaluation on the
-training axis is its global step, except that the final evaluation after task i is placed at
+incomplete. Failed jobs enter nothing. The x position of an evaluation on the training axis
+is its global step, except that the final evaluation after task i is placed at
 (i + 1) · steps_per_task and the initial one at 0: a method that never trains (random) records
 global step 0 for every evaluation.
 """
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from sqlalchemy import String, select, type_coerce
-from sqlalchemy import exc as sa_exc
-from sqlalchemy.engine import make_url
 
-from lrlbench.db.models import EvalKind, Evaluation, Job, JobState
-from lrlbench.db.store import DatabaseError, Store, UnknownExperimentError
+from lrlbench.db import JobState, StoreError, open_store
+from lrlbench.db.provenance import mixture_note
+from lrlbench.db.results import Curves, Finals, read_results
 
 REFERENCES = ("oracle", "random")  # the upper and lower references of Fig. 2
 UNREGISTERED = "other"  # the category of a method this lrlbench no longer registers
@@ -39,30 +34,21 @@ class ReportError(Exception):
 
 
 @dataclass(frozen=True)
-class Finals:
-    """End-of-task arrays of n runs: p and success (n, K, K), initial b (n, K), task ids (n, K)."""
-
-    p: np.ndarray
-    success: np.ndarray
-    initial: np.ndarray
-    task_ids: np.ndarray
-
-
-@dataclass(frozen=True)
 class Results:
-    """One experiment's jobs (indexed by job id) and evaluations, possibly a selection of them.
+    """One experiment's jobs (indexed by job id) and results, possibly a selection of them.
 
     `jobs` columns: method, category, order_id, order (tuple of task ids), seed, state, k,
-    complete. `evaluations` columns: job_id, kind, i (trained position, −1 initial), j
-    (evaluated position), task_id, step (global step), x (position on the training axis),
-    mean_return, success_rate.
+    complete, provenance (of the attempt that finished the job; None: never claimed). `ends`
+    holds the end-of-task arrays of every job of the experiment, `curves` the periodic
+    evaluations when they were read (for Fig. 3).
     """
 
     experiment: str
     steps_per_task: int
     categories: tuple[str, ...]
     jobs: pd.DataFrame
-    evaluations: pd.DataFrame
+    ends: Finals
+    curves: Curves | None
 
     def select(self, methods: Sequence[str] | None = None, order_id: str | None = None
                ) -> Results:
@@ -86,13 +72,20 @@ class Results:
         if jobs.empty:  # both exist, never together
             raise ReportError(f"no jobs of {', '.join(methods or [])} with order {order_id!r} "
                               f"in experiment {self.experiment!r}")
-        evaluations = self.evaluations[self.evaluations.job_id.isin(jobs.index)]
-        return replace(self, jobs=jobs, evaluations=evaluations)
+        return replace(self, jobs=jobs)
 
     def only(self, job_ids: np.ndarray) -> Results:
-        """These jobs (a subset of the selection) and their evaluations."""
-        return replace(self, jobs=self.jobs.loc[job_ids],
-                       evaluations=self.evaluations[self.evaluations.job_id.isin(job_ids)])
+        """These jobs (a subset of the selection)."""
+        return replace(self, jobs=self.jobs.loc[job_ids])
+
+    def complete(self) -> Results:
+        """The complete jobs of the selection; a ReportError (saying what is missing) if none."""
+        ids = self.complete_ids()
+        if ids.size == 0:
+            note = self.exclusion_note(partial=False)
+            raise ReportError(f"no complete job in experiment {self.experiment!r} yet"
+                              + (f" ({note})" if note else ""))
+        return self.only(ids)
 
     def methods(self) -> list[str]:
         """Methods present, by category (registry order), then in the order of their first job."""
@@ -160,125 +153,69 @@ class Results:
             notes.append(f"{int(failed.sum())} failed job(s) excluded ({describe(failed)})")
         return "; ".join(notes)
 
-    def finals(self, job_ids: np.ndarray) -> Finals:
-        """p, success and initial arrays of these jobs; NaN where not evaluated (yet)."""
-        k = self.k()
-        n = len(job_ids)
-        ev = self.evaluations
-        rows = pd.Index(job_ids).get_indexer(ev.job_id)
-        p = np.full((n, k, k), np.nan)
-        success = np.full((n, k, k), np.nan)
-        initial = np.full((n, k), np.nan)
-        final = ((ev.kind == EvalKind.FINAL).to_numpy()) & (rows >= 0)
-        at = (rows[final], ev.i.to_numpy()[final], ev.j.to_numpy()[final])
-        p[at] = ev.mean_return.to_numpy()[final]
-        success[at] = ev.success_rate.to_numpy()[final]
-        first = ((ev.kind == EvalKind.INITIAL).to_numpy()) & (rows >= 0)
-        initial[rows[first], ev.j.to_numpy()[first]] = ev.mean_return.to_numpy()[first]
-        task_ids = np.array([list(o) for o in self.jobs.order.loc[job_ids]], dtype=object)
-        return Finals(p, success, initial, task_ids.reshape(n, k))
+    def finals(self, job_ids: np.ndarray | None = None) -> Finals:
+        """End-of-task arrays of these jobs (default: the selection); NaN where not evaluated."""
+        self.k()  # one K, or a ReportError
+        return self.ends.take(self.jobs.index.to_numpy() if job_ids is None else job_ids)
 
+    def provenance_note(self, *, strict: bool = False) -> str | None:
+        """Where the selected jobs were computed by more than one revision, a dirty tree, or on
+        different machines, devices or precisions: which, with job counts. strict: a
+        ReportError instead (the caller is told before anything is written)."""
+        note = mixture_note(p for p in self.jobs.provenance if p is not None)
+        if note and strict:
+            raise ReportError(f"--strict: the report would aggregate {note}; report them "
+                              f"separately (--algo, --order) or rerun them on one setup")
+        return note
 
-def open_store(url: str) -> Store:
-    """A Store on an existing lrlbench database; a missing or empty one is a ReportError."""
-    parsed = make_url(url) if "://" in url else None
-    if parsed is not None and parsed.get_backend_name() == "sqlite":
-        database = parsed.database or ""
-        if database and database != ":memory:" and not database.startswith("file:") \
-                and not Path(database).exists():
-            raise ReportError(f"no database at {database}; results are written by lrlbench run "
-                              f"(or pass --db)")
-    try:
-        store = Store(url)
-        store.check_version()
-        store.experiment_names()
-    except DatabaseError as e:
-        raise ReportError(str(e)) from None
-    except sa_exc.DBAPIError:
-        raise ReportError(f"{url} holds no lrlbench results (no tables yet); results are "
-                          f"written by lrlbench run") from None
-    return store
+    @property
+    def evaluations(self) -> pd.DataFrame:
+        """The selected jobs' evaluations, long: job_id, kind, i (trained position, −1 initial),
+        j (evaluated position), x (position on the training axis), mean_return."""
+        ends = self.ends.take(self.jobs.index.to_numpy())
+        n, i, j = np.nonzero(ends.written)
+        initial_n, initial_j = np.nonzero(~np.isnan(ends.initial))
+        parts = [pd.DataFrame({"job_id": ends.job_ids[initial_n], "kind": "initial", "i": -1,
+                               "j": initial_j, "x": 0,
+                               "mean_return": ends.initial[initial_n, initial_j]}),
+                 pd.DataFrame({"job_id": ends.job_ids[n], "kind": "final", "i": i, "j": j,
+                               "x": (i + 1) * self.steps_per_task,
+                               "mean_return": ends.p[n, i, j]})]
+        if self.curves is not None:
+            c = self.curves
+            mine = np.isin(c.job_id, ends.job_ids)
+            parts.append(pd.DataFrame({"job_id": c.job_id[mine], "kind": "periodic",
+                                       "i": c.i[mine], "j": c.j[mine], "x": c.step[mine],
+                                       "mean_return": c.mean_return[mine]}))
+        return pd.concat(parts, ignore_index=True)
 
 
 def load_results(url: str, experiment: str | None = None, *, periodic: bool = True) -> Results:
-    """Every job and evaluation of `experiment` (default: the latest one) in the database.
-
-    Periodic evaluations are 15 of every 16 rows at the paper's scale and only Fig. 3 reads
-    them: periodic=False leaves them out.
-    """
-    store = open_store(url)
+    """Every job of `experiment` (default: the latest) and its results. Periodic evaluations
+    are read only with `periodic` (only Fig. 3 draws them)."""
     try:
-        name = experiment or store.latest_experiment()
-        if name is None:
-            raise ReportError(f"no experiments in {url}; start one with lrlbench run")
+        store = open_store(url, create=False)
         try:
-            exp_id = store.experiment_id(name)
-        except UnknownExperimentError as e:
-            raise ReportError(str(e)) from None
-        steps_per_task = int(store.experiment_config(exp_id)["sac"]["steps_per_task"])
-        jobs, evaluations = _read(store, exp_id, periodic)
-    finally:
-        store.close()
-    if jobs.empty:
-        raise ReportError(f"experiment {name!r} has no jobs")
-    categories, by_method = _categories(jobs.method.unique())
-    jobs["category"] = jobs.method.map(by_method)
-    jobs["order"] = [tuple(json.loads(o)) for o in jobs.pop("order_json")]
-    jobs["k"] = jobs.order.map(len)
-    evaluations = _dedup_finals(evaluations)
-    evaluations["x"] = _training_axis(evaluations, steps_per_task)
-    is_final = evaluations.kind == EvalKind.FINAL
-    n_final = evaluations[is_final].groupby("job_id").size().reindex(jobs.index, fill_value=0)
-    jobs["complete"] = (jobs.state == JobState.DONE) & (n_final == jobs.k ** 2)
-    jobs = jobs[["method", "category", "order_id", "order", "seed", "state", "k", "complete"]]
-    return Results(name, steps_per_task, categories, jobs, evaluations)
-
-
-def _read(store: Store, exp_id: int, periodic: bool) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """The two queries; enums come back as plain strings (no per-row Python enum objects)."""
-    job_stmt = (select(Job.id.label("job_id"), Job.method, Job.order_id, Job.order_json, Job.seed,
-                       type_coerce(Job.state, String).label("state"))
-                .where(Job.experiment_id == exp_id).order_by(Job.id))
-    eval_stmt = (select(Evaluation.job_id, type_coerce(Evaluation.kind, String).label("kind"),
-                        Evaluation.trained_task_index.label("i"),
-                        Evaluation.eval_task_index.label("j"),
-                        Evaluation.eval_task_id.label("task_id"),
-                        Evaluation.global_step.label("step"), Evaluation.mean_return,
-                        Evaluation.success_rate)
-                 .where(Evaluation.job_id.in_(select(Job.id).where(Job.experiment_id == exp_id)))
-                 .order_by(Evaluation.job_id, Evaluation.global_step, Evaluation.id))
-    if not periodic:
-        eval_stmt = eval_stmt.where(Evaluation.kind != EvalKind.PERIODIC)
-    with store._reader.connect() as conn:  # the Store's read-only (plain BEGIN) engine
-        jobs = pd.read_sql(job_stmt, conn, index_col="job_id")
-        # The big query skips SQLAlchemy's per-row Result objects (half its time at 10⁵ rows):
-        # its compiled text runs on the DB-API cursor of the same connection, so inside the
-        # transaction the jobs query began, and both queries see one snapshot.
-        sql = str(eval_stmt.compile(dialect=conn.dialect,
-                                    compile_kwargs={"literal_binds": True}))
-        cursor = conn.connection.cursor()
-        try:
-            cursor.execute(sql)
-            evaluations = pd.DataFrame.from_records(
-                cursor.fetchall(), columns=[d[0] for d in cursor.description])
+            read = read_results(store, experiment, curves=periodic)
         finally:
-            cursor.close()
-    return jobs, evaluations
-
-
-def _dedup_finals(ev: pd.DataFrame) -> pd.DataFrame:
-    """Keep the latest (by global step, then write) final row per (job, i, j)."""
-    final = ev.kind == EvalKind.FINAL
-    dup = ev[final].duplicated(["job_id", "i", "j"], keep="last")
-    return ev.drop(index=dup.index[dup.to_numpy()]).reset_index(drop=True)
-
-
-def _training_axis(ev: pd.DataFrame, steps_per_task: int) -> np.ndarray:
-    x = ev.step.to_numpy(dtype=np.int64).copy()
-    final = (ev.kind == EvalKind.FINAL).to_numpy()
-    x[final] = (ev.i.to_numpy()[final] + 1) * steps_per_task
-    x[(ev.kind == EvalKind.INITIAL).to_numpy()] = 0
-    return x
+            store.close()
+    except StoreError as e:
+        raise ReportError(str(e)) from None
+    if not read.jobs:
+        raise ReportError(f"experiment {read.experiment.name!r} has no jobs")
+    methods = [j.method for j in read.jobs]
+    categories, by_method = _categories(list(dict.fromkeys(methods)))
+    k = np.array([len(j.order) for j in read.jobs])
+    jobs = pd.DataFrame({
+        "method": methods, "category": [by_method[m] for m in methods],
+        "order_id": [j.order_id for j in read.jobs], "order": [j.order for j in read.jobs],
+        "seed": [j.seed for j in read.jobs], "state": [j.state.value for j in read.jobs], "k": k,
+        "complete": (np.array([j.state == JobState.DONE for j in read.jobs], bool)
+                     & (read.finals.written.sum(axis=(1, 2)) == k ** 2)),
+        "provenance": [j.provenance for j in read.jobs],
+    }, index=pd.Index(read.finals.job_ids, name="job_id"))
+    return Results(read.experiment.name, read.experiment.steps_per_task, categories, jobs,
+                   read.finals, read.curves)
 
 
 def _categories(methods: Sequence[str]) -> tuple[tuple[str, ...], dict[str, str]]:

@@ -24,7 +24,7 @@ from rich.table import Table
 from rich.text import Text
 
 from lrlbench import metrics
-from lrlbench.report.frames import ReportError, Results
+from lrlbench.report.frames import Results
 
 FORMATS = ("rich", "md", "csv", "latex", "json")  # the CLI's --format (rich: `rich_table`)
 HEADERS = ("category", "method", "P mean", "P std", "IQM [95 % CI]", "BWT", "FWT", "forgetting",
@@ -33,47 +33,51 @@ HEADERS = ("category", "method", "P mean", "P std", "IQM [95 % CI]", "BWT", "FWT
 
 @dataclass(frozen=True)
 class MethodTable:
-    """The numbers (`frame`, one row per method, NaN where undefined) and what they exclude."""
+    """The numbers (`frame`, one row per method, NaN where undefined), what they exclude
+    (`note`), and whether the runs were computed by mixed code or setups (`provenance`)."""
 
     experiment: str
     k: int
     frame: pd.DataFrame
     note: str | None
+    provenance: str | None = None
+
+    @property
+    def notes(self) -> list[str]:
+        """What is printed under the table, one line each."""
+        return [n for n in (self.note, self.provenance) if n]
 
 
 def method_table(results: Results, methods: Sequence[str] | None = None,
                  order_id: str | None = None, *, reps: int = metrics.BOOTSTRAP_REPS,
-                 seed: int = 0) -> MethodTable:
+                 seed: int = 0, strict: bool = False) -> MethodTable:
     """Table 1 over the complete jobs of `methods` and `order_id` (all if None); a ReportError
-    if there are none."""
-    results = results.select(methods, order_id)
-    ids = results.complete_ids()
-    note = results.exclusion_note(partial=False)
-    if ids.size == 0:
-        raise ReportError(f"no complete job in experiment {results.experiment!r} yet"
-                          + (f" ({note})" if note else ""))
-    complete = results.only(ids)
-    k = complete.k()
-    finals = complete.finals(ids)
+    if there are none, or (strict) if they were computed by mixed code or setups."""
+    selected = results.select(methods, order_id)
+    complete = selected.complete()
+    provenance = complete.provenance_note(strict=strict)
+    finals = complete.finals()
+    order, jobs = complete.methods(), complete.jobs
     run = metrics.run_metrics(finals.p, finals.success, finals.initial)
-    methods = complete.jobs.method.to_numpy()
-    rank = {c: n for n, c in enumerate(results.categories)}
+    owner = jobs.method.to_numpy()
     rows = []
-    for method in complete.methods():
-        mine = methods == method
+    for method in order:
+        mine = owner == method
         performance = metrics.summarise(run.performance[mine])
         iqm, low, high = metrics.iqm_with_ci(_by_task(finals.p[mine, -1], finals.task_ids[mine]),
                                              reps=reps, seed=seed)
-        rows.append({"category": complete.category(method), "method": method,
+        rows.append({"category": jobs.category[mine].iloc[0], "method": method,
                      "P_mean": performance.mean, "P_std": performance.std, "IQM": iqm,
                      "IQM_low": low, "IQM_high": high, "BWT": run.bwt[mine].mean(),
                      "FWT": run.fwt[mine].mean(), "forgetting": run.forgetting[mine].mean(),
                      "success": run.success[mine].mean(), "runs": performance.n})
+    rank = {c: n for n, c in enumerate(results.categories)}
     frame = pd.DataFrame(rows)
     frame = (frame.assign(rank=frame.category.map(rank))
              .sort_values(["rank", "P_mean"], ascending=[True, False], kind="stable")
              .drop(columns="rank").reset_index(drop=True))
-    return MethodTable(results.experiment, k, frame, note)
+    return MethodTable(results.experiment, finals.p.shape[-1], frame,
+                       selected.exclusion_note(partial=False), provenance)
 
 
 def _by_task(last_rows: np.ndarray, task_ids: np.ndarray) -> np.ndarray:
@@ -107,7 +111,8 @@ def _title(table: MethodTable) -> str:
 def rich_table(table: MethodTable) -> Table:
     """For the terminal: the category as a heading row over its methods (a column fewer, so
     the table fits 100 columns), the exclusions as the caption."""
-    out = Table(title=_title(table), caption=table.note, box=box.SIMPLE_HEAD)
+    out = Table(title=_title(table), caption="\n".join(table.notes) or None,
+                box=box.SIMPLE_HEAD)
     out.add_column(HEADERS[1])
     for header in HEADERS[2:]:
         out.add_column(header, justify="right")
@@ -130,12 +135,13 @@ def render(table: MethodTable, fmt: str) -> str:
         rows = [{k: (None if isinstance(v, float) and math.isnan(v) else v)
                  for k, v in record.items()} for record in table.frame.to_dict("records")]
         return json.dumps({"experiment": table.experiment, "k": table.k, "rows": rows,
-                           "note": table.note}, indent=2, allow_nan=False) + "\n"
+                           "note": table.note, "provenance": table.provenance}, indent=2,
+                          allow_nan=False) + "\n"
     if fmt == "md":
         lines = [f"**{_title(table)}**", "", "| " + " | ".join(HEADERS) + " |",
                  "|" + "|".join(["---"] * 2 + ["---:"] * (len(HEADERS) - 2)) + "|"]
         lines += ["| " + " | ".join(_cells(row)) + " |" for _, row in table.frame.iterrows()]
-        return "\n".join(lines + (["", f"_{table.note}_"] if table.note else [])) + "\n"
+        return "\n".join(lines + [f"\n_{n}_" for n in table.notes]) + "\n"
     if fmt == "latex":
         return _latex(table)
     raise ValueError(f"unknown format {fmt!r}; valid: {', '.join(FORMATS[1:])}")
@@ -152,8 +158,7 @@ def _latex(table: MethodTable) -> str:
         lines.append(" & ".join(_tex(c) for c in _cells(row)) + r" \\")
         previous = row.category
     lines += [r"\bottomrule", r"\end{tabular}"]
-    if table.note:
-        lines.append(r"\par\footnotesize " + _tex(table.note))
+    lines += [r"\par\footnotesize " + _tex(n) for n in table.notes]
     return "\n".join(lines) + "\n"
 
 
