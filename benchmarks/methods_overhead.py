@@ -30,12 +30,13 @@ def prepared_agent(name: str, transitions: int, config: SACConfig) -> SACAgent:
     gen = torch.Generator().manual_seed(1)
     for task in range(CURRENT + 1):
         agent.begin_task(task)
-        agent.buffers[task].add_batch(
-            torch.randn(transitions, OBS, generator=gen),
-            torch.rand(transitions, ACT, generator=gen) * 2 - 1,
-            torch.randn(transitions, generator=gen),
-            torch.randn(transitions, OBS, generator=gen),
-            torch.zeros(transitions))
+        fields = (torch.randn(transitions, OBS, generator=gen),
+                  torch.rand(transitions, ACT, generator=gen) * 2 - 1,
+                  torch.randn(transitions, generator=gen),
+                  torch.randn(transitions, OBS, generator=gen),
+                  torch.zeros(transitions))
+        for row in zip(*(f.numpy() for f in fields), strict=True):
+            agent.buffers[task].add(*row)
         if task < CURRENT:
             for _ in range(5):
                 agent.update(task)

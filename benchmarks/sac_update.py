@@ -50,9 +50,9 @@ def random_transitions(seed: int) -> dict[str, np.ndarray]:
 
 def ours(config: SACConfig, data: dict[str, np.ndarray]) -> SACAgent:
     agent = SACAgent(OBS_DIM, ACT_DIM, NUM_TASKS, config, seed=0)
-    agent.buffers[0].add_batch(
-        data["obs"], data["action"], data["reward"], data["next_obs"], data["terminated"]
-    )
+    fields = (data["obs"], data["action"], data["reward"], data["next_obs"], data["terminated"])
+    for row in zip(*fields, strict=True):
+        agent.buffers[0].add(*row)
     return agent
 
 

@@ -59,7 +59,7 @@ def db_share(steps: int, folder: Path) -> tuple[float, float]:
     from lrlbench.db.store import JobSpec
     from lrlbench.envs import load_suite
     from lrlbench.runner.experiment import build_protocol, load_presets
-    from lrlbench.runner.worker import run_job
+    from lrlbench.runner.worker import job_identity, run_job
 
     suite = load_suite()
     preset = load_presets()["smoke"]
@@ -72,7 +72,8 @@ def db_share(steps: int, folder: Path) -> tuple[float, float]:
     store.add_jobs(exp, [JobSpec("sac", "forward", tuple(preset["tasks"]), 0)])
     job = store.claim_job(exp, "bench", 600)
     t0 = time.perf_counter()
-    run_job(store, url, job, protocol, folder / "ckpt", threading.Event())
+    run_job(store, url, job, protocol, folder / "ckpt", threading.Event(),
+            job_identity(store, exp, protocol, job))
     return TimedStore.seconds, time.perf_counter() - t0
 
 

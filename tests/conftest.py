@@ -15,7 +15,9 @@ import sys
 import time
 import uuid
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
@@ -24,16 +26,49 @@ from sqlalchemy import Engine, create_engine, inspect, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.pool import NullPool
 
-from lrlbench.db import Store
+from lrlbench.db import Store, results
 from lrlbench.envs import FlatEnv, Suite, load_flat, load_suite
+from lrlbench.runner.engine import LifelongRun, MemorySink, Schedule, task_envs
+from lrlbench.sac.agent import SACAgent
 from lrlbench.sac.config import SACConfig
+
+if TYPE_CHECKING:
+    from lrlbench.sac.hooks import Method
 
 SUITE = load_suite()
 TASK_IDS = list(SUITE.tasks)
 # A real two-task lifelong sequence in a few seconds: small networks, a few hundred steps.
-SEQUENCE = SACConfig(steps_per_task=200, random_steps=100, learning_starts=64, batch_size=32,
+SEQUENCE = SACConfig(random_steps=100, learning_starts=64, batch_size=32,
                      buffer_capacity=1000, actor_hidden=(32, 32), trunk_out=40,
                      critic_hidden=(32, 32))
+SEQUENCE_STEPS = 200
+
+
+@dataclass
+class LifelongResult:
+    """What a test sees of a lifelong run through the production engine."""
+
+    agent: SACAgent
+    sink: MemorySink
+
+    @property
+    def p(self) -> np.ndarray:
+        return self.sink.p_matrix()
+
+
+def run_lifelong(method: Method, *, order: tuple[str, ...] = ("T0", "T3"),
+                 config: SACConfig = SEQUENCE, steps: int = SEQUENCE_STEPS, seed: int = 0,
+                 n_eval_episodes: int = 1, eval_every: int = 0, checkpoint_every: int = 0,
+                 suite: Suite = SUITE, checkpoint: dict | None = None) -> LifelongResult:
+    """Train `method` on `order` with the engine every job uses, output kept in memory."""
+    agent = SACAgent(FlatEnv.observation_dim, FlatEnv.action_dim, len(order), config, seed=seed,
+                     method=method)
+    schedule = Schedule(steps_per_task=steps, eval_every=eval_every,
+                        n_eval_episodes=n_eval_episodes, checkpoint_every=checkpoint_every,
+                        episode_steps=suite.timing.episode_steps)
+    sink = MemorySink()
+    LifelongRun(agent, task_envs(order, suite, seed), schedule, sink).run(checkpoint)
+    return LifelongResult(agent, sink)
 
 
 def assert_same(a: object, b: object) -> None:
@@ -183,8 +218,9 @@ def rows(db: Path | str, sql: str) -> list[tuple]:
 def final_matrices(db: Path | str) -> dict[tuple, np.ndarray]:
     """p[i, j] of every job of the latest experiment, by (method, order, seed)."""
     store = Store(as_url(db))
-    exp = store.experiment_id(store.latest_experiment())
-    matrices = {(j.method, j.order_id, j.seed): store.p_matrix(j.id) for j in store.jobs(exp)}
+    exp = store.find_experiment()
+    p = results.final_matrices(store, exp.id)
+    matrices = {(j.method, j.order_id, j.seed): p[j.id] for j in store.jobs(exp.id)}
     store.close()
     return matrices
 

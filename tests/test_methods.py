@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
+from conftest import run_lifelong
 
-from lrlbench.methods.base import Method
 from lrlbench.methods.registry import UnknownMethodError, available, get
-from lrlbench.runner.sequence import run_sequence
+from lrlbench.runner.experiment import check_method_options, parse_sets
 from lrlbench.sac.config import SACConfig
+from lrlbench.sac.hooks import Method
 
-TINY = SACConfig(steps_per_task=120, random_steps=60, learning_starts=40, batch_size=16,
+TINY_STEPS = 120
+TINY = SACConfig(random_steps=60, learning_starts=40, batch_size=16,
                  buffer_capacity=500, actor_hidden=(32, 32), trunk_out=40,
                  critic_hidden=(32, 32))
 ORDER = ("T0", "T3")
@@ -64,11 +68,11 @@ class Recorder(Method):
 
 def test_every_hook_fires_in_the_documented_order():
     recorder = Recorder()
-    run_sequence(recorder, ORDER, _suite(), TINY, seed=0, n_eval_episodes=1)
+    run_lifelong(recorder, order=ORDER, suite=_suite(), config=TINY, steps=TINY_STEPS)
     # Collapse each update's four hooks into one token and each run of updates into one.
     names = [n for n, _ in recorder.calls]
     per_update = ["actor_batch", "loss_terms", "transform_grads", "after_update"]
-    updates = TINY.steps_per_task - TINY.learning_starts + 1
+    updates = TINY_STEPS - TINY.learning_starts + 1
     expected = ["build_actor"]
     for _task in range(2):
         expected += ["before_task", *per_update * updates, "after_task"]
@@ -85,16 +89,19 @@ def _suite():
 
 def test_random_is_only_evaluated_and_scores_like_random():
     method = get("random").build()
-    result = run_sequence(method, ORDER, _suite(), TINY, seed=0, n_eval_episodes=2)
+    result = run_lifelong(method, order=ORDER, suite=_suite(), config=TINY, steps=TINY_STEPS,
+                          n_eval_episodes=2)
     assert np.all(result.p < -300)  # uniform random actions do not turn the valve
 
 
 def test_oracle_keeps_past_tasks_exactly_and_sac_does_not():
     """Oracle's task-0 policy is untouched by training task 1; fine-tuned SAC's is not."""
     suite = _suite()
-    oracle = run_sequence(get("oracle").build(), ORDER, suite, TINY, seed=0, n_eval_episodes=1)
+    oracle = run_lifelong(get("oracle").build(), order=ORDER, suite=suite, config=TINY,
+                          steps=TINY_STEPS)
     assert oracle.p[1, 0] == oracle.p[0, 0]
-    sac = run_sequence(get("sac").build(), ORDER, suite, TINY, seed=0, n_eval_episodes=1)
+    sac = run_lifelong(get("sac").build(), order=ORDER, suite=suite, config=TINY,
+                       steps=TINY_STEPS)
     assert sac.p[1, 0] != sac.p[0, 0]
 
 
@@ -110,16 +117,6 @@ def test_oracle_trunks_are_independent():
     assert not torch.equal(actor.features(obs, 0), actor.features(obs, 1))
 
 
-def test_state_dicts_round_trip_for_the_baselines(tmp_path):
-    for name in ("oracle", "random", "sac"):
-        method = get(name).build()
-        path = tmp_path / f"{name}.pt"
-        torch.save(method.state_dict(), path)
-        fresh = get(name).build()
-        fresh.load_state_dict(torch.load(path, weights_only=True))
-        assert fresh.state_dict() == method.state_dict()
-
-
 def test_registry_needs_no_edit_for_a_new_method(tmp_path, monkeypatch):
     """An eleventh method is one file in lrlbench/methods: discovery finds it by itself."""
     import lrlbench.methods as package
@@ -128,16 +125,37 @@ def test_registry_needs_no_edit_for_a_new_method(tmp_path, monkeypatch):
     extra.mkdir()
     (extra / "mine.py").write_text(
         "from dataclasses import dataclass\n"
-        "from lrlbench.methods.base import Method\n"
+        "from lrlbench.methods.common import NON_NEGATIVE, check_options\n"
         "from lrlbench.methods.registry import register\n"
+        "from lrlbench.sac.hooks import Method\n"
         "@dataclass(frozen=True)\nclass MineConfig:\n    strength: float = 1.0\n"
+        "    def __post_init__(self):\n        check_options(self, strength=NON_NEGATIVE)\n"
         "@register('mine', config=MineConfig, category='regularisation')\n"
         "class Mine(Method):\n    '''My method.'''\n")
     monkeypatch.setattr(package, "__path__", [*package.__path__, str(extra)])
     info = get("mine")
     assert info.summary == "My method." and info.build({"strength": 2.0}).config.strength == 2.0
+    with pytest.raises(ValueError, match=r"MineConfig\.strength = -1 is invalid"):
+        info.build({"strength": -1})
     from lrlbench.methods import registry
 
     monkeypatch.delitem(registry._REGISTRY, "mine")
 
 
+def _number_options() -> list[tuple[str, str]]:
+    """(method, option) for every option of a registered method that takes an int or float."""
+    return [(name, f.name) for name, info in available().items()
+            for f in dataclasses.fields(info.config_cls)
+            if "bool" not in str(f.type) and ("int" in str(f.type) or "float" in str(f.type))]
+
+
+@pytest.mark.parametrize(("name", "option"), _number_options())
+def test_a_bool_is_never_taken_for_a_number(name, option):
+    """`--set ewc.reg_coef=true` parses (as TOML) to True, which must not pass as 1."""
+    sets = parse_sets([f"{name}.{option}=true"])
+    assert sets == {name: {option: True}}
+    field = rf"{get(name).config_cls.__name__}\.{option}"
+    with pytest.raises(ValueError, match=rf"^{field} = True is invalid; it must be "):
+        get(name).build(sets[name])
+    with pytest.raises(ValueError, match=rf"--set {name}: {field} = True is invalid"):
+        check_method_options(sets)

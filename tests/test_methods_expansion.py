@@ -9,13 +9,12 @@ import io
 import numpy as np
 import pytest
 import torch
-from conftest import SEQUENCE
+from conftest import assert_same, run_lifelong
 from torch import Tensor
 
 from lrlbench.methods.apd import APD, SPARSE_ENTRY_BYTES, APDConfig
-from lrlbench.methods.l2 import MIB
+from lrlbench.methods.common import MIB
 from lrlbench.methods.registry import get
-from lrlbench.runner.sequence import run_sequence
 from lrlbench.sac.agent import SACAgent
 from lrlbench.sac.config import SACConfig
 
@@ -31,8 +30,10 @@ def make(seed: int = 0, **options: float) -> tuple[APD, SACAgent]:
     rng = np.random.default_rng(seed)
     for buffer in agent.buffers:
         n = 200
-        buffer.add_batch(rng.uniform(-1, 1, (n, OBS)), rng.uniform(-1, 1, (n, ACT)),
-                         rng.standard_normal(n), rng.uniform(-1, 1, (n, OBS)), np.zeros(n))
+        fields = (rng.uniform(-1, 1, (n, OBS)), rng.uniform(-1, 1, (n, ACT)),
+                  rng.standard_normal(n), rng.uniform(-1, 1, (n, OBS)), np.zeros(n))
+        for row in zip(*fields, strict=True):
+            buffer.add(*row)
     return method, agent
 
 
@@ -182,7 +183,7 @@ def test_memory_bytes_count_masks_and_nonzero_tau_and_the_cap_is_honoured():
 
 def test_two_task_sequence_completes_with_finite_returns(suite):
     method = get("apd").build()
-    result = run_sequence(method, ("T0", "T3"), suite, SEQUENCE, seed=0, n_eval_episodes=1)
+    result = run_lifelong(method)
     assert result.p.shape == (2, 2) and np.isfinite(result.p).all()
     assert set(method.memory_bytes()) == {0, 1}
 
@@ -216,5 +217,4 @@ def test_state_dict_roundtrips_exactly():
         assert torch.equal(fresh.actor.features(obs, task), agent.actor.features(obs, task))
     for _ in range(3):
         assert fresh.update(2) == agent.update(2)
-    for key, value in agent.named_tensors().items():
-        assert torch.equal(fresh.named_tensors()[key], value), key
+    assert_same(fresh.state_dict(), agent.state_dict())

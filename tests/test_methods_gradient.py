@@ -8,19 +8,17 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from conftest import SEQUENCE, assert_same
+from conftest import run_lifelong
 from scipy.optimize import minimize
 from torch import Tensor, nn
 
 from lrlbench.methods.agem import AGEM, AGEMConfig
-from lrlbench.methods.base import Method
 from lrlbench.methods.gem import GEM, GEMConfig, PastGradients, solve_dual
 from lrlbench.methods.registry import get
-from lrlbench.runner.sequence import run_sequence
 from lrlbench.sac.agent import SACAgent
 from lrlbench.sac.config import SACConfig
+from lrlbench.sac.hooks import Method
 from lrlbench.sac.networks import Actor, ActorSpec
-from lrlbench.sac.replay import Batch
 
 OBS, ACT, TASKS = 6, 3, 3
 CURRENT = 2  # tasks 0 and 1 are past
@@ -35,8 +33,10 @@ def make_agent(method: Method, sizes: tuple[int, ...] = (100, 100, 100)) -> SACA
     agent = SACAgent(OBS, ACT, TASKS, TINY, seed=0, method=method)
     rng = np.random.default_rng(0)
     for buffer, n in zip(agent.buffers, sizes, strict=True):
-        buffer.add_batch(rng.uniform(-1, 1, (n, OBS)), rng.uniform(-1, 1, (n, ACT)),
-                         rng.standard_normal(n), rng.uniform(-1, 1, (n, OBS)), np.zeros(n))
+        fields = (rng.uniform(-1, 1, (n, OBS)), rng.uniform(-1, 1, (n, ACT)),
+                  rng.standard_normal(n), rng.uniform(-1, 1, (n, OBS)), np.zeros(n))
+        for row in zip(*fields, strict=True):
+            buffer.add(*row)
     for task in range(CURRENT):
         agent.begin_task(task)
         agent.end_task(task)
@@ -190,10 +190,8 @@ def test_gem_batched_past_gradients_equal_per_task_autograd(cls: type[GEM],
     trunk = list(agent.actor.trunk.parameters())
     assert past.tasks == [0, 1]
     for row, k in enumerate(past.tasks):
-        memory, n = method.memory.memories[k], len(method.memory.memories[k])
         batch = (method.memory.sample(k, batch_size, generator) if batch_size is not None
-                 else Batch(memory.obs[:n], memory.action[:n], memory.reward[:n],
-                            memory.next_obs[:n], memory.terminated[:n]))
+                 else method.memory.whole(k))
         head = list(agent.actor.heads[k].parameters())
         grads = torch.autograd.grad(agent.actor_loss(k, batch), trunk + head)
         torch.testing.assert_close(past.trunk[row], torch.cat([g.reshape(-1)
@@ -282,15 +280,11 @@ def test_invalid_options_are_refused() -> None:
     ("agem", {"memory_per_task": 200, "ref_batch_size": 32}),
     ("gem", {"memory_per_task": 64}),
 ])
-def test_two_task_sequence_runs_and_its_state_round_trips(name: str, options: dict[str, Any],
-                                                          suite, tmp_path) -> None:
+def test_a_two_task_run_keeps_a_memory_of_each_task(name: str, options: dict[str, Any]) -> None:
+    """Through the production engine (its exact checkpoint resume is tested for every method
+    in test_engine.py)."""
     method = get(name).build(options)
-    result = run_sequence(method, ("T0", "T3"), suite, SEQUENCE, seed=0, n_eval_episodes=1)
+    result = run_lifelong(method)
     assert np.isfinite(result.p).all()
-    state = method.state_dict()
-    assert state["memory"]["tasks"] == [0, 1]
-    torch.save(state, tmp_path / "method.pt")
-    fresh = get(name).build(options)
-    fresh.load_state_dict(torch.load(tmp_path / "method.pt", weights_only=True))
-    assert_same(fresh.state_dict(), state)
-    assert fresh.memory_bytes() == method.memory_bytes()
+    assert method.state_dict()["memory"]["tasks"] == [0, 1]
+    assert set(method.memory_bytes()) == {0, 1}

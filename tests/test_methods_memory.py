@@ -3,20 +3,16 @@ CLOS's subspaces, gradients and Stiefel trunk, caps, real sequences and exact ch
 
 from __future__ import annotations
 
-import io
-
 import numpy as np
 import pytest
 import torch
-from conftest import SEQUENCE, assert_same
+from conftest import run_lifelong
 from torch import Tensor, nn
 
-from lrlbench.methods.base import Method
 from lrlbench.methods.clos import SubspaceActor, cayley_retraction
+from lrlbench.methods.common import MIB
 from lrlbench.methods.er import ExperienceReplay
-from lrlbench.methods.l2 import MIB
 from lrlbench.methods.registry import get
-from lrlbench.runner.sequence import run_sequence
 from lrlbench.sac.agent import SACAgent
 from lrlbench.sac.config import SACConfig
 from lrlbench.sac.networks import ActorSpec, squashed_gaussian
@@ -34,8 +30,10 @@ def fill(agent: SACAgent, task: int, n: int = 200, marker: float | None = None) 
     obs = rng.uniform(-1, 1, (n, OBS))
     if marker is not None:
         obs[:, 0], obs[:, 1] = marker, np.arange(n)
-    agent.buffers[task].add_batch(obs, rng.uniform(-1, 1, (n, ACT)), rng.standard_normal(n),
-                                  rng.uniform(-1, 1, (n, OBS)), np.zeros(n))
+    fields = (obs, rng.uniform(-1, 1, (n, ACT)), rng.standard_normal(n),
+              rng.uniform(-1, 1, (n, OBS)), np.zeros(n))
+    for row in zip(*fields, strict=True):
+        agent.buffers[task].add(*row)
 
 
 def train(agent: SACAgent, task: int, updates: int) -> list[dict[str, float]]:
@@ -54,7 +52,7 @@ def test_er_replays_only_past_tasks_memories_and_nothing_in_the_first_task():
     agent.actor.trunk.register_forward_hook(
         lambda _m, args, _out: seen.append(args[0].detach().clone()) if replaying else None
     )
-    original = method.replay.loss
+    original = method.replay_loss
 
     def spy(*args, **kwargs):
         nonlocal replaying
@@ -64,17 +62,17 @@ def test_er_replays_only_past_tasks_memories_and_nothing_in_the_first_task():
         finally:
             replaying = False
 
-    method.replay.loss = spy  # type: ignore[method-assign]
+    method.replay_loss = spy  # type: ignore[method-assign]
     for task in range(TASKS):
         fill(agent, task, marker=10.0 * (task + 1))
     first = train(agent, 0, 5)
     assert seen == [] and all("er" not in m for m in first)
-    memory_ids = {0: set(method.replay.memory.memories[0].obs[:, 1].tolist())}
+    memory_ids = {0: set(method.memory.whole(0).obs[:, 1].tolist())}
     assert len(memory_ids[0]) == 50
     # Overwrite task 0's buffer: replay must come from its memory, not from the buffer.
     agent.buffers[0].data[:, 0] = -99.0
     train(agent, 1, 3)
-    memory_ids[1] = set(method.replay.memory.memories[1].obs[:, 1].tolist())
+    memory_ids[1] = set(method.memory.whole(1).obs[:, 1].tolist())
     seen.clear()
     agent.begin_task(2)
     metrics = [agent.update(2) for _ in range(4)]
@@ -102,13 +100,11 @@ def test_batched_replay_loss_is_the_mean_of_each_past_tasks_own_actor_loss(name)
         agent.log_alpha[0].fill_(-1.0)
         agent.log_alpha[1].fill_(0.5)
     agent.begin_task(2)
-    replay = method.replay  # type: ignore[attr-defined]
-    past = replay.past(agent.context)
-    assert past.tasks == [0, 1]
-    obs = past.sample(5, agent.generator)
+    past = method.past_tasks(2)  # type: ignore[attr-defined]
+    assert past == [0, 1]
+    obs = method.memory.stacked(past).sample(5, agent.generator)  # type: ignore[attr-defined]
     noise = torch.randn(2, 5, ACT, generator=torch.Generator().manual_seed(0))
-    view = method.actor.project if name == "clos" else None  # type: ignore[attr-defined]
-    batched = replay.replay_loss(agent.actor, agent, past, obs, view, noise)
+    batched = agent.past_actor_loss(past, obs, noise)
     per_task = []
     for k in range(2):
         mean, log_std = agent.actor.head(agent.actor.features(obs[k], k), k)
@@ -236,46 +232,7 @@ def test_clos_trunk_stays_on_the_stiefel_manifold_over_200_updates():
 @pytest.mark.parametrize("name", ["er", "clos"])
 def test_two_task_sequence_completes_with_finite_returns(suite, name):
     method = get(name).build({"memory_per_task": 100})
-    result = run_sequence(method, ("T0", "T3"), suite, SEQUENCE, seed=0, n_eval_episodes=1)
+    result = run_lifelong(method)
     assert result.p.shape == (2, 2) and np.isfinite(result.p).all()
     row_bytes = (2 * 21 + 9 + 2) * 4
     assert method.memory_bytes() == {0: 100 * row_bytes, 1: 100 * row_bytes}
-
-
-def checkpoint_roundtrip(name: str, overrides: dict[str, object]) -> None:
-    """Train two tasks, checkpoint mid-task-1 through torch.save / weights_only load into a
-    fresh agent and method, and check both continue bit-identically."""
-
-    def build() -> tuple[Method, SACAgent]:
-        method = get(name).build(overrides)
-        agent = SACAgent(OBS, ACT, TASKS, TINY, seed=3, method=method)
-        for task in range(TASKS):
-            fill(agent, task)
-        return method, agent
-
-    method, agent = build()
-    train(agent, 0, 4)
-    agent.begin_task(1)
-    for _ in range(3):
-        agent.update(1)
-    buffer = io.BytesIO()
-    torch.save(agent.state_dict(), buffer)
-    buffer.seek(0)
-    state = torch.load(buffer, weights_only=True)
-    fresh_method, fresh = build()
-    fresh.load_state_dict(state)
-    assert_same(fresh_method.state_dict(), method.state_dict())
-    assert fresh_method.memory_bytes() == method.memory_bytes()
-    for _ in range(3):
-        assert fresh.update(1) == agent.update(1)
-    fresh.end_task(1)
-    agent.end_task(1)
-    assert_same(fresh_method.state_dict(), method.state_dict())
-    for key, value in agent.named_tensors().items():
-        assert torch.equal(fresh.named_tensors()[key], value), key
-
-
-
-@pytest.mark.parametrize("name", ["er", "clos"])
-def test_state_dict_roundtrips_exactly(name):
-    checkpoint_roundtrip(name, {"memory_per_task": 30, "replay_batch_size": 8})

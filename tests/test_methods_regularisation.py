@@ -7,16 +7,15 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from conftest import SEQUENCE, assert_same
+from conftest import SEQUENCE, run_lifelong
 from torch import Tensor, nn
 
-from lrlbench.methods.base import Method
 from lrlbench.methods.ewc import EWC, EWCConfig, diagonal_fisher
 from lrlbench.methods.l2 import L2, L2Config
 from lrlbench.methods.registry import get
-from lrlbench.runner.sequence import run_sequence
 from lrlbench.sac.agent import SACAgent
 from lrlbench.sac.config import SACConfig
+from lrlbench.sac.hooks import Method
 from lrlbench.sac.networks import Actor, ActorSpec
 
 OBS, ACT, TASKS = 6, 3, 3
@@ -32,8 +31,10 @@ def make_agent(method: Method, seed: int = 0, dtype: torch.dtype = torch.float32
     rng = np.random.default_rng(seed)
     for buffer in agent.buffers:
         n = 100
-        buffer.add_batch(rng.uniform(-1, 1, (n, OBS)), rng.uniform(-1, 1, (n, ACT)),
-                         rng.standard_normal(n), rng.uniform(-1, 1, (n, OBS)), np.zeros(n))
+        fields = (rng.uniform(-1, 1, (n, OBS)), rng.uniform(-1, 1, (n, ACT)),
+                  rng.standard_normal(n), rng.uniform(-1, 1, (n, OBS)), np.zeros(n))
+        for row in zip(*fields, strict=True):
+            buffer.add(*row)
     return agent
 
 
@@ -260,19 +261,19 @@ def test_invalid_options_are_refused() -> None:
 @pytest.mark.parametrize(("name", "options"), [
     ("l2", {}), ("ewc", {"fisher_samples": 256}),
 ])
-def test_two_task_sequence_runs_and_its_state_round_trips(name: str, options: dict[str, Any],
-                                                          suite, tmp_path) -> None:
+def test_a_restored_method_rebuilds_the_same_penalty(name: str, options: dict[str, Any],
+                                                     tmp_path) -> None:
+    """After a two-task run through the production engine (its exact checkpoint resume is
+    tested for every method in test_engine.py), the penalty a restored method builds from its
+    anchors is the one it had."""
     method = get(name).build(options)
-    result = run_sequence(method, ("T0", "T3"), suite, SEQUENCE, seed=0, n_eval_episodes=1)
+    result = run_lifelong(method)
     assert np.isfinite(result.p).all()
     state = method.state_dict()
     assert state["tasks"] == [0, 1] and len(state["anchors"]) == 2
     torch.save(state, tmp_path / "method.pt")
     fresh = get(name).build(options)
     fresh.load_state_dict(torch.load(tmp_path / "method.pt", weights_only=True))
-    assert_same(fresh.state_dict(), state)
-    assert fresh.memory_bytes() == method.memory_bytes()
-    # The restored method rebuilds the same penalty.
     actor = Actor(ActorSpec.from_config(21, 9, 2, SEQUENCE))
     torch.testing.assert_close(
         fresh.loss_terms(actor, None, None)[name],  # type: ignore[arg-type]

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent / "data"))
-import make_reference  # noqa: E402
+import make_reference
 
 REFERENCE = json.loads((Path(__file__).parent / "data" / "reference_smoke.json").read_text())
 

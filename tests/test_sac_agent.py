@@ -6,6 +6,7 @@ checkpoint in a fresh process; the resume test uses that.
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import random
@@ -19,10 +20,10 @@ import pytest
 import torch
 from torch import Tensor
 
-from lrlbench.methods.base import Method, TaskContext, overridden_hooks
 from lrlbench.sac.agent import SACAgent
 from lrlbench.sac.config import SACConfig
-from lrlbench.sac.networks import Actor
+from lrlbench.sac.hooks import Method, TaskContext, overridden_hooks
+from lrlbench.sac.networks import Actor, squashed_gaussian
 from lrlbench.sac.replay import Batch
 
 REPO = Path(__file__).resolve().parents[1]
@@ -101,6 +102,16 @@ def make(seed: int = 0, config: SACConfig = TINY, method: Method | None = None) 
     return SACAgent(OBS, ACT, TASKS, config, seed, AnchorMethod() if method is None else method)
 
 
+def tensors(agent: SACAgent) -> dict[str, Tensor]:
+    """Copies of the learned and target tensors in ``agent.state_dict()``, by dotted path."""
+    state = agent.state_dict()
+    out = {f"actor.{k}": v.clone() for k, v in state["actor"].items()}
+    for key in ("critics", "critic_targets"):
+        for t, critic in enumerate(state[key]):
+            out |= {f"{key}.{t}.{k}": v.clone() for k, v in critic.items()}
+    return out | {f"log_alpha.{t}": v.clone() for t, v in enumerate(state["log_alpha"])}
+
+
 def assert_same_tensors(a: dict[str, Tensor], b: dict[str, Tensor]) -> None:
     assert a.keys() == b.keys()
     different = [k for k in a if not torch.equal(a[k], b[k])]
@@ -126,7 +137,7 @@ def test_same_seed_gives_bit_identical_parameters_and_another_seed_does_not() ->
         random.seed(0)
         agent = make(seed)
         drive(agent, 0, 150)
-        runs.append(agent.named_tensors())
+        runs.append(tensors(agent))
     assert_same_tensors(runs[0], runs[1])
     assert all(not torch.equal(runs[0][k], runs[2][k]) for k in runs[0] if "log_alpha" not in k)
     assert torch.equal(torch.get_rng_state(), global_state)  # the global RNG is never used
@@ -157,7 +168,7 @@ def test_resume_in_a_fresh_process_is_bit_identical(tmp_path: Path) -> None:
         timeout=120,
     )
     resumed = torch.load(out, weights_only=True)
-    assert_same_tensors(agent.named_tensors(), resumed["tensors"])
+    assert_same_tensors(tensors(agent), resumed["tensors"])
     assert resumed["counters"] == [agent.env_steps, agent.num_updates, agent.method.updates]
     assert torch.equal(resumed["torch_rng"], agent.generator.get_state())
     assert resumed["numpy_rng"] == agent.np_rng.bit_generator.state
@@ -169,7 +180,7 @@ def _resume(ckpt: str, out: str, stop: int, threads: int) -> None:
     agent.load_state_dict(torch.load(ckpt, weights_only=True))
     drive(agent, agent.env_steps, stop)
     state = {
-        "tensors": agent.named_tensors(),
+        "tensors": tensors(agent),
         "counters": [agent.env_steps, agent.num_updates, agent.method.updates],
         "torch_rng": agent.generator.get_state(),
         "numpy_rng": agent.np_rng.bit_generator.state,
@@ -240,12 +251,45 @@ def test_auto_alpha_falls_while_entropy_is_above_target() -> None:
 def test_bf16_updates_run_and_stay_finite() -> None:
     agent = SACAgent(OBS, ACT, 1, SACConfig(**{**TINY.to_dict(), "precision": "bf16"}), 0)
     fill(agent, 0, 64, terminated=False)
-    before = {k: v.clone() for k, v in agent.named_tensors().items()}
+    before = tensors(agent)
     metrics = [agent.update(0) for _ in range(20)]
     assert all(np.isfinite(v) for m in metrics for v in m.values())
-    after = agent.named_tensors()
+    after = tensors(agent)
     assert all(after[k].dtype == torch.float32 for k in after)
     assert not torch.equal(before["actor.trunk.0.weight"], after["actor.trunk.0.weight"])
+
+
+def test_past_actor_loss_is_each_tasks_own_loss_and_follows_their_critics() -> None:
+    """The batched loss of several tasks equals the mean of their own SAC actor losses, also
+    after one of them trained and after a checkpoint was loaded (the stacked critics and
+    temperatures are a snapshot the agent must rebuild)."""
+    agent = SACAgent(OBS, ACT, TASKS, TINY, 0)
+    for task in range(TASKS):
+        fill(agent, task, 64, terminated=False, seed=task)
+    tasks = [2, 0]
+    obs = torch.rand(2, 5, OBS) * 2 - 1
+    noise = torch.randn(2, 5, ACT, generator=torch.Generator().manual_seed(0))
+
+    def own_losses() -> Tensor:
+        losses = []
+        for row, k in enumerate(tasks):
+            mean, log_std = agent.actor.head(agent.actor.features(obs[row], k), k)
+            action, log_prob = squashed_gaussian(mean, log_std, noise[row])
+            q = agent.critics[k](obs[row], action)
+            alpha = agent.log_alpha[k].exp()
+            losses.append((alpha * log_prob - torch.minimum(q[0], q[1])).mean())
+        return torch.stack(losses).mean()
+
+    saved = copy.deepcopy(agent.state_dict())
+    first = agent.past_actor_loss(tasks, obs, noise)
+    torch.testing.assert_close(first, own_losses())
+    for _ in range(5):
+        agent.update(2)
+    trained = agent.past_actor_loss(tasks, obs, noise)
+    assert not torch.equal(trained, first)
+    torch.testing.assert_close(trained, own_losses())
+    agent.load_state_dict(saved)
+    assert torch.equal(agent.past_actor_loss(tasks, obs, noise), first)
 
 
 # --------------------------------------------------------------------------- heads and hooks
@@ -255,15 +299,16 @@ def test_only_the_current_tasks_head_and_critic_change() -> None:
     fill(agent, 1, 64, terminated=False, seed=1)
     for _ in range(10):  # gives head 0 Adam momentum that must not leak into task 1's updates
         agent.update(0)
-    before = {k: v.clone() for k, v in agent.named_tensors().items()}
+    before = tensors(agent)
     for _ in range(10):
         agent.update(1)
-    after = agent.named_tensors()
+    after = tensors(agent)
     changed = {k for k in after if not torch.equal(before[k], after[k])}
     expected = {
         k
         for k in after
-        if k.startswith(("actor.trunk", "actor.heads.1", "critic1", "critic_target1", "log_alpha1"))
+        if k.startswith(("actor.trunk", "actor.heads.1", "critics.1.", "critic_targets.1.",
+                         "log_alpha.1"))
     }
     assert changed == expected
     assert all(p.grad is None for t in (0, 2) for p in agent.actor.heads[t].parameters())
@@ -468,11 +513,7 @@ def test_config_defaults_follow_the_paper_and_round_trip_through_json() -> None:
     assert config.actor_hidden == config.critic_hidden == (256, 256)
     assert config.trunk_out == 512
     assert (config.gamma, config.tau, config.batch_size, config.alpha) == (0.99, 0.005, 256, 0.2)
-    assert (config.random_steps, config.steps_per_task, config.buffer_capacity) == (
-        10_000,
-        80_000,
-        100_000,
-    )
+    assert (config.random_steps, config.buffer_capacity) == (10_000, 100_000)
     custom = SACConfig(actor_hidden=(64, 32), alpha_mode="auto", precision="bf16")
     assert SACConfig.from_dict(json.loads(json.dumps(custom.to_dict()))) == custom
     with pytest.raises(ValueError, match="unknown fields"):

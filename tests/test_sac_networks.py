@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from lrlbench.sac.config import SACConfig
-from lrlbench.sac.networks import Actor, ActorSpec, TwinQ, squashed_gaussian
+from lrlbench.sac.networks import Actor, ActorSpec, StackedTwinQ, TwinQ, squashed_gaussian
 
 SPEC = ActorSpec(
     obs_dim=5,
@@ -178,3 +178,38 @@ def test_twin_q_under_bf16_autocast_returns_fp32_close_to_fp32() -> None:
         low = twin(obs, act)
     assert low.dtype == torch.float32
     torch.testing.assert_close(low, twin(obs, act), rtol=0.05, atol=0.02)
+
+
+class TaskScaledActor(Actor):
+    """Task-dependent features, without a batched override: exercises the per-task fallback."""
+
+    def features(self, obs: Tensor, task: int) -> Tensor:
+        return (task + 1.0) * self.trunk(obs)
+
+
+@pytest.mark.parametrize("cls", [Actor, TaskScaledActor])
+def test_stacked_features_and_heads_equal_each_tasks_own_pass(cls: type[Actor]) -> None:
+    torch.manual_seed(0)
+    actor = cls(SPEC)
+    tasks = [2, 0, 3]
+    obs = torch.randn(3, 7, SPEC.obs_dim)
+    mean, log_std = actor.stacked_head(actor.stacked_features(obs, tasks), tasks)
+    for row, task in enumerate(tasks):
+        own_mean, own_log_std = actor.head(actor.features(obs[row], task), task)
+        torch.testing.assert_close(mean[row], own_mean, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(log_std[row], own_log_std, rtol=1e-5, atol=1e-6)
+
+
+def test_stacked_twin_q_is_each_critics_own_min_q_and_a_frozen_copy() -> None:
+    torch.manual_seed(0)
+    critics = [TwinQ(5, 3, (16, 8)) for _ in range(3)]
+    obs, action = torch.randn(3, 7, 5), torch.rand(3, 7, 3) * 2 - 1
+    stacked = StackedTwinQ(critics)
+    min_q = stacked.min_q(obs, action)
+    for k, critic in enumerate(critics):
+        q = critic(obs[k], action[k])
+        torch.testing.assert_close(min_q[k], torch.minimum(q[0], q[1]), rtol=1e-5, atol=1e-6)
+    assert not any(w.requires_grad for w in stacked.weights + stacked.biases)
+    with torch.no_grad():
+        critics[0].weights[0].add_(1.0)
+    assert torch.equal(stacked.min_q(obs, action), min_q)  # a snapshot, not a view

@@ -85,24 +85,6 @@ def test_sampling_an_empty_buffer_is_an_error() -> None:
         ReplayBuffer(OBS, ACT, 4).sample(2, torch.Generator())
 
 
-@pytest.mark.parametrize("chunks", [[3, 4], [6, 9], [2, 11], [14]])
-def test_add_batch_matches_adding_one_by_one(chunks: list[int]) -> None:
-    capacity = 6
-    expected = filled(capacity, sum(chunks))
-    buffer = ReplayBuffer(OBS, ACT, capacity)
-    start = 0
-    for n in chunks:
-        fields = [transition(i) for i in range(start, start + n)]
-        buffer.add_batch(*(np.stack([np.asarray(f[k]) for f in fields]) for k in range(5)))
-        start += n
-    assert (buffer.pos, buffer.size, buffer.num_added) == (
-        expected.pos,
-        expected.size,
-        expected.num_added,
-    )
-    assert torch.equal(buffer.data, expected.data)
-
-
 def test_state_dict_keeps_only_the_filled_part_and_round_trips() -> None:
     buffer = filled(10, 4)
     state = buffer.state_dict()

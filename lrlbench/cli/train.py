@@ -4,12 +4,21 @@ from __future__ import annotations
 
 import csv
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
 from lrlbench.cli.common import SuiteOption, UserError, console, load_suite_or_fail
+
+if TYPE_CHECKING:
+    from lrlbench.db import EvalRow, TrainRow
+    from lrlbench.envs import Suite
+    from lrlbench.runner.loop import TaskProgress
+    from lrlbench.sac.config import SACConfig
+
+CURVE_COLUMNS = ["step", "eval_return", "eval_std", "success_rate", "train_return", "wall_s"]
 
 
 def train(
@@ -37,14 +46,10 @@ def train(
 
     import torch
 
-    from lrlbench.envs import load_flat
-    from lrlbench.runner.loop import TaskProgress, evaluate, greedy, train_task
-    from lrlbench.sac.agent import SACAgent
     from lrlbench.sac.config import SACConfig
 
     torch.set_num_threads(threads)
-    overrides: dict[str, object] = {"device": device, "precision": precision,
-                                    "steps_per_task": steps}
+    overrides: dict[str, object] = {"device": device, "precision": precision}
     if random_steps is not None:
         overrides["random_steps"] = random_steps
     try:
@@ -53,56 +58,86 @@ def train(
         raise UserError(str(e)) from None
     out = out or Path("runs") / f"train-{task}-s{seed}"
     out.mkdir(parents=True, exist_ok=True)
-    env = load_flat(task, seed=seed, suite=s)
-    eval_env = load_flat(task, seed=seed + 100_000, suite=s)
-    agent = SACAgent(env.observation_dim, env.action_dim, 1, config, seed=seed)
-
-    rows: list[dict[str, float]] = []
-    curve_file = (out / "curve.csv").open("w", newline="")
-    writer = csv.DictWriter(curve_file, ["step", "eval_return", "eval_std", "success_rate",
-                                         "train_return", "wall_s"])
-    writer.writeheader()
-    start = time.perf_counter()
-
-    def record(p: TaskProgress) -> None:
-        result = evaluate(greedy(agent, 0), eval_env, eval_episodes, seed=seed + 100_000)
-        row = {"step": p.step, "eval_return": result.mean_return, "eval_std": result.std_return,
-               "success_rate": result.success_rate,
-               "train_return": p.episode_return if p.episode_return is not None else float("nan"),
-               "wall_s": time.perf_counter() - start}
-        rows.append(row)
-        writer.writerow(row)
-        curve_file.flush()
-        if not console.is_terminal:
-            console.print(f"step {p.step}: eval {result.mean_return:.1f} ± {result.std_return:.1f}"
-                          f" success {result.success_rate:.0%} ({row['wall_s']:.0f} s)")
-
-    record(TaskProgress(step=0, steps=steps))
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-    with Progress(TextColumn("{task.description}"), BarColumn(),
-                  TextColumn("{task.completed:>6.0f}/{task.total:.0f}"),
-                  TextColumn("{task.fields[rate]:>5.0f} steps/s"), TimeRemainingColumn(),
-                  TextColumn("eval {task.fields[eval]}"), console=console,
-                  disable=not console.is_terminal) as bar:
-        job = bar.add_task(f"SAC {task}", total=steps, rate=0.0, eval="-")
-
-        def show(p: TaskProgress) -> None:
-            elapsed = time.perf_counter() - start
-            bar.update(job, completed=p.step, rate=p.step / max(elapsed, 1e-9),
-                       eval=f"{rows[-1]['eval_return']:.0f}")
-
-        def every(p: TaskProgress) -> None:
-            record(p)
-            show(p)
-
-        train_task(agent, env, 0, steps, on_step=show, every=eval_every, on_every=every)
-    curve_file.close()
-    torch.save(agent.actor.state_dict(), out / "actor.pt")
+    rows = _train(task, s, config, seed, steps, eval_every, eval_episodes, out)
     _plot(rows, out / "curve.png", f"SAC on {task} ({s.tasks[task].shape}), seed {seed}")
     best = max(r["eval_return"] for r in rows)
     console.print(f"final eval {rows[-1]['eval_return']:.1f}, best {best:.1f}; "
                   f"wrote {out / 'curve.csv'} and {out / 'curve.png'}")
+
+
+class CurveSink:
+    """The engine's output as `curve.csv` rows (one per evaluation) and a progress bar; the
+    train log and checkpoints are not kept (the actor is saved at the end)."""
+
+    def __init__(self, writer: csv.DictWriter[str], flush: Callable[[], None],
+                 on_progress: Callable[[int, float | None], None]) -> None:
+        self.writer, self.flush, self.on_progress = writer, flush, on_progress
+        self.rows: list[dict[str, float]] = []
+        self.started = time.perf_counter()
+        self.last_return: float | None = None
+
+    def write_evaluations(self, rows: Sequence[EvalRow]) -> None:
+        (result,) = rows  # one task
+        row = {"step": result.global_step, "eval_return": result.mean_return,
+               "eval_std": result.std_return, "success_rate": result.success_rate,
+               "train_return": float("nan") if self.last_return is None else self.last_return,
+               "wall_s": time.perf_counter() - self.started}
+        self.rows.append(row)
+        self.writer.writerow(row)
+        self.flush()
+        if not console.is_terminal:
+            console.print(f"step {row['step']}: eval {result.mean_return:.1f} ± "
+                          f"{result.std_return:.1f} success {result.success_rate:.0%} "
+                          f"({row['wall_s']:.0f} s)")
+        self.on_progress(result.global_step, result.mean_return)
+
+    def write_train_log(self, rows: Sequence[TrainRow]) -> None:
+        pass
+
+    def save_checkpoint(self, state: dict[str, Any]) -> None:
+        pass
+
+    def on_episode(self, task_index: int, progress: TaskProgress, global_step: int) -> None:
+        self.last_return = progress.episode_return
+        self.on_progress(global_step, None)
+
+
+def _train(task: str, suite: Suite, config: SACConfig, seed: int, steps: int, eval_every: int,
+           eval_episodes: int, out: Path) -> list[dict[str, float]]:
+    """Single-task SAC through the lifelong engine (a one-task order); returns the curve."""
+    import torch
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from lrlbench.envs import load_flat
+    from lrlbench.runner.engine import LifelongRun, Schedule, TaskEnv
+    from lrlbench.sac.agent import SACAgent
+
+    eval_seed = seed + 100_000
+    env = TaskEnv(task, load_flat(task, seed=seed, suite=suite),
+                  load_flat(task, seed=eval_seed, suite=suite), eval_seed)
+    agent = SACAgent(env.train.observation_dim, env.train.action_dim, 1, config, seed=seed)
+    schedule = Schedule(steps_per_task=steps, eval_every=eval_every,
+                        n_eval_episodes=eval_episodes, checkpoint_every=0,
+                        episode_steps=suite.timing.episode_steps)
+    with (out / "curve.csv").open("w", newline="") as curve_file, Progress(
+            TextColumn("{task.description}"), BarColumn(),
+            TextColumn("{task.completed:>6.0f}/{task.total:.0f}"),
+            TextColumn("{task.fields[rate]:>5.0f} steps/s"), TimeRemainingColumn(),
+            TextColumn("eval {task.fields[eval]}"), console=console,
+            disable=not console.is_terminal) as bar:
+        writer = csv.DictWriter(curve_file, CURVE_COLUMNS)
+        writer.writeheader()
+        job = bar.add_task(f"SAC {task}", total=steps, rate=0.0, eval="-")
+
+        def show(step: int, eval_return: float | None) -> None:
+            elapsed = time.perf_counter() - sink.started
+            extra = {} if eval_return is None else {"eval": f"{eval_return:.0f}"}
+            bar.update(job, completed=step, rate=step / max(elapsed, 1e-9), **extra)
+
+        sink = CurveSink(writer, curve_file.flush, show)
+        LifelongRun(agent, [env], schedule, sink).run()
+    torch.save(agent.actor.state_dict(), out / "actor.pt")
+    return sink.rows
 
 
 def _plot(rows: list[dict[str, float]], path: Path, title: str) -> None:

@@ -16,15 +16,19 @@ gradient (−(g·g_ref/‖g_ref‖²) times theirs, which lowers the past losses
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from torch import Tensor
 
-from lrlbench.methods.base import Method, TaskContext
-from lrlbench.methods.l2 import MIB, check_cap
-from lrlbench.methods.memory import EpisodicMemory
+from lrlbench.methods.common import (
+    MEMORY_CAP,
+    POSITIVE_INT,
+    EpisodicMemoryMethod,
+    check_options,
+    flat,
+)
 from lrlbench.methods.registry import register
+from lrlbench.sac.hooks import TaskContext
 
 
 @dataclass(frozen=True)
@@ -42,51 +46,8 @@ class AGEMConfig:
     stay under it."""
 
     def __post_init__(self) -> None:
-        for name in ("memory_per_task", "ref_batch_size"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and not isinstance(value, bool) and value > 0):
-                raise ValueError(f"AGEMConfig.{name} = {value!r} is invalid; "
-                                 "it must be a positive int")
-        check_cap("AGEMConfig", self.memory_cap_mb)
-
-
-def memory_cap_bytes(cap_mb: float | None) -> int | None:
-    return None if cap_mb is None else int(cap_mb * MIB)
-
-
-class EpisodicMemoryMethod(Method):
-    """A method whose only past-task data is a tiny episodic memory, filled when each task
-    ends (A-GEM, GEM). `memory_changed` is where a subclass drops what it derived from the
-    memories."""
-
-    def __init__(self, config: Any) -> None:
-        super().__init__(config)
-        self.memory = EpisodicMemory(config.memory_per_task, memory_cap_bytes(config.memory_cap_mb))
-
-    def _past(self, task: int) -> list[int]:
-        return [k for k in self.memory.tasks if k != task]
-
-    def memory_changed(self) -> None:
-        """Called after the memories were filled or restored."""
-
-    def after_task(self, ctx: TaskContext) -> None:
-        self.memory.store(ctx.task, ctx.agent.buffers[ctx.task], ctx.agent.generator)
-        self.memory_changed()
-
-    def memory_bytes(self) -> dict[int, int]:
-        return self.memory.nbytes()
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"memory": self.memory.state_dict()}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.memory.load_state_dict(state["memory"])
-        self.memory_changed()
-
-
-def flat(tensors: list[Tensor]) -> Tensor:
-    """One vector of ``tensors``' entries, in order."""
-    return torch.cat([t.reshape(-1) for t in tensors])
+        check_options(self, memory_per_task=POSITIVE_INT, ref_batch_size=POSITIVE_INT,
+                      memory_cap_mb=MEMORY_CAP)
 
 
 @register("agem", config=AGEMConfig, category="gradient")
@@ -108,14 +69,14 @@ class AGEM(EpisodicMemoryMethod):
 
         Draws the batch and the policy noise from the agent's generator.
         """
-        agent, past = ctx.agent, self._past(ctx.task)
+        agent, past = ctx.agent, self.past_tasks(ctx.task)
         per_task = -(-self.config.ref_batch_size // len(past))
         losses = [agent.actor_loss(k, self.memory.sample(k, per_task, agent.generator))
                   for k in past]
         return torch.autograd.grad(torch.stack(losses).mean(), params, allow_unused=True)
 
     def transform_grads(self, params: list[Tensor], ctx: TaskContext) -> None:
-        past = self._past(ctx.task)
+        past = self.past_tasks(ctx.task)
         if not past:
             return
         ref = self.reference_gradient(params, ctx)

@@ -37,9 +37,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lrlbench.methods.base import Method, TaskContext
-from lrlbench.methods.l2 import MIB, check_cap
+from lrlbench.methods.common import (
+    MEMORY_CAP,
+    MIB,
+    NON_NEGATIVE,
+    POSITIVE_INT,
+    check_options,
+)
 from lrlbench.methods.registry import register
+from lrlbench.sac.hooks import Method, TaskContext
 from lrlbench.sac.networks import Actor, ActorSpec, build_trunk
 from lrlbench.sac.replay import Batch
 
@@ -165,15 +171,10 @@ class APDConfig:
     whose masks and drift centre alone would not fit fails when its first task begins."""
 
     def __post_init__(self) -> None:
-        for name in ("l1_coef", "drift_coef", "prune_threshold", "consolidation_gap"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and value >= 0):
-                raise ValueError(f"APDConfig.{name} = {value!r} is invalid; it must be >= 0")
-        for name in ("consolidate_every", "clusters_per_consolidation", "kmeans_iterations"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and not isinstance(value, bool) and value > 0):
-                raise ValueError(f"APDConfig.{name} = {value!r} is invalid; it must be an int > 0")
-        check_cap("APDConfig", self.memory_cap_mb)
+        check_options(self, l1_coef=NON_NEGATIVE, drift_coef=NON_NEGATIVE,
+                      prune_threshold=NON_NEGATIVE, consolidation_gap=NON_NEGATIVE,
+                      consolidate_every=POSITIVE_INT, clusters_per_consolidation=POSITIVE_INT,
+                      kmeans_iterations=POSITIVE_INT, memory_cap_mb=MEMORY_CAP)
 
 
 @register("apd", config=APDConfig, category="expansion")

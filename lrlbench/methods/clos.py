@@ -16,7 +16,8 @@ Three parts, as in the paper:
    backwards, which is the paper's argument for gradients of different tasks staying
    orthogonal below the features (the widening layers, 21→256 and 256→512, can be isometric
    only forwards).
-3. Experience replay of past tasks' tiny episodic memories, as ``er``.
+3. Experience replay of past tasks' tiny episodic memories, as ``er`` (``common.ReplayMethod``;
+   the projections apply to the replayed rows through ``SubspaceActor.stacked_features``).
 
 The Cayley transform is computed in closed form without any n × n matrix: with K = XᵀD,
 T = D − XK and E = ¼(Kᵀ − K + TᵀT) (p × p), the Woodbury identity on W = [A X][X −A]ᵀ gives
@@ -31,17 +32,16 @@ otherwise random-walk XᵀX away from I over 80k updates (~2e-6 after 8k updates
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from lrlbench.methods.base import Method, TaskContext
-from lrlbench.methods.er import ERConfig, PastTaskReplay
+from lrlbench.methods.common import ReplayConfig, ReplayMethod
 from lrlbench.methods.registry import register
+from lrlbench.sac.hooks import TaskContext
 from lrlbench.sac.networks import Actor, ActorSpec
-from lrlbench.sac.replay import Batch
 
 REORTHONORMALISE_EVERY = 100
 """Updates between Newton–Schulz clean-ups of the trunk's fp32 orthogonality drift."""
@@ -78,9 +78,11 @@ class SubspaceActor(Actor):
         u = self.bases[task]
         return self.trunk(obs) @ u @ u.T
 
-    def project(self, features: Tensor, tasks: list[int]) -> Tensor:
-        """P_k applied to block k of stacked features (K, m, F), one batched matmul pair."""
-        u = self.bases[tasks]
+    def stacked_features(self, obs: Tensor, tasks: Sequence[int]) -> Tensor:
+        """One trunk pass for all K blocks, then P_k on block k: one batched matmul pair."""
+        k, m, _ = obs.shape
+        u = self.bases[list(tasks)]
+        features = self.trunk(obs.view(k * m, -1)).view(k, m, -1)
         return torch.bmm(torch.bmm(features, u), u.transpose(1, 2))
 
     def stiefel_weights(self) -> list[Tensor]:
@@ -116,21 +118,19 @@ def newton_schulz(x: Tensor) -> Tensor:
 
 
 @dataclass(frozen=True)
-class CLOSConfig(ERConfig):
+class CLOSConfig(ReplayConfig):
     """Options of ORTHOG-SUBSPACE: its replay's, as ER's (the subspace rank is
     trunk_out // num_tasks, as in the paper's equal split of the feature space)."""
 
 
 @register("clos", config=CLOSConfig, category="gradient")
-class OrthogSubspace(Method):
+class OrthogSubspace(ReplayMethod):
     """Per-task orthogonal feature subspaces, a Stiefel-manifold trunk, and replay."""
 
     config: CLOSConfig
 
     def __init__(self, config: CLOSConfig) -> None:
         super().__init__(config)
-        self.replay = PastTaskReplay(config.memory_per_task, config.replay_batch_size,
-                                     config.memory_cap_mb)
         self.actor: SubspaceActor | None = None
         self._weights: list[Tensor] = []
         self._before: list[Tensor] = []
@@ -138,10 +138,6 @@ class OrthogSubspace(Method):
     def build_actor(self, spec: ActorSpec) -> Actor:
         self.actor = SubspaceActor(spec)
         return self.actor
-
-    def loss_terms(self, actor: Actor, batch: Batch, ctx: TaskContext) -> dict[str, Tensor]:
-        loss = self.replay.loss(actor, ctx, view=self._actor().project)
-        return {} if loss is None else {"er": loss}
 
     def transform_grads(self, params: list[Tensor], ctx: TaskContext) -> None:
         # Keep X before Adam's step: the step D is read off as (after − before).
@@ -159,19 +155,7 @@ class OrthogSubspace(Method):
             y = cayley_retraction(x, d)
             w.copy_(newton_schulz(y) if clean_up else y)
 
-    def after_task(self, ctx: TaskContext) -> None:
-        self.replay.store(ctx)
-
     def _actor(self) -> SubspaceActor:
         if self.actor is None:
             raise RuntimeError("clos acts through its own actor; build the agent with it")
         return self.actor
-
-    def memory_bytes(self) -> dict[int, int]:
-        return self.replay.memory.nbytes()
-
-    def state_dict(self) -> dict[str, Any]:
-        return self.replay.state_dict()
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.replay.load_state_dict(state)

@@ -17,64 +17,34 @@ One forward records each layer's (x, z); one backward, batched over the 2·|A| o
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
-from lrlbench.methods.base import TaskContext
-from lrlbench.methods.l2 import (
+from lrlbench.methods.common import (
+    BOOL,
+    FRACTION,
+    MEMORY_CAP,
+    NON_NEGATIVE,
+    POSITIVE_INT,
     Quadratic,
     QuadraticPenalty,
-    check_cap,
-    is_number,
+    check_options,
+    check_taps,
     nbytes,
+    tap_linears,
+    trunk_linears,
     trunk_snapshot,
 )
 from lrlbench.methods.registry import register
+from lrlbench.sac.hooks import TaskContext
 from lrlbench.sac.networks import Actor
 
 FISHER_CHUNK = 64
 """Samples per backward when estimating the Fisher: bounds the (samples, out, in) per-sample
 Fisher of the widest layer to ~34 MB at the paper's shapes."""
-
-
-def trunk_linears(actor: Actor) -> list[nn.Linear]:
-    """The trunk's Linear layers, checked to hold every trunk parameter (shared with GEM)."""
-    linears = [m for m in actor.trunk.modules() if isinstance(m, nn.Linear)]
-    owned = {id(p) for m in linears for p in m.parameters(recurse=False)}
-    if owned != {id(p) for p in actor.trunk.parameters()}:
-        raise TypeError(
-            "per-sample trunk gradients need every trunk parameter inside an nn.Linear "
-            f"(found {type(actor.trunk).__name__} with parameters elsewhere)"
-        )
-    return linears
-
-
-@contextmanager
-def tap_linears(linears: list[nn.Linear]) -> Iterator[list[tuple[nn.Linear, Tensor, Tensor]]]:
-    """Record (layer, input, output) of every call of ``linears`` inside the block."""
-    taps: list[tuple[nn.Linear, Tensor, Tensor]] = []
-    handles = [
-        m.register_forward_hook(lambda m, inputs, output: taps.append((m, inputs[0], output)))
-        for m in linears
-    ]
-    try:
-        yield taps
-    finally:
-        for handle in handles:
-            handle.remove()
-
-
-def check_taps(taps: list[tuple[nn.Linear, Tensor, Tensor]], linears: list[nn.Linear]) -> None:
-    """Each layer must run exactly once per forward, on (rows, features) inputs."""
-    if sorted(id(m) for m, _, _ in taps) != sorted(id(m) for m in linears):
-        raise TypeError("per-sample trunk gradients need each trunk Linear called once per pass")
-    if any(x.dim() != 2 for _, x, _ in taps):
-        raise TypeError("per-sample trunk gradients need 2-D (rows, features) layer inputs")
 
 
 def diagonal_fisher(actor: Actor, task: int, obs: Tensor, variance_eps: float = 0.0,
@@ -137,22 +107,9 @@ class EWCConfig:
     state would not fit fails when its first task begins."""
 
     def __post_init__(self) -> None:
-        checks = [
-            ("reg_coef", is_number(self.reg_coef) and self.reg_coef >= 0, ">= 0"),
-            ("fisher_samples", isinstance(self.fisher_samples, int)
-             and not isinstance(self.fisher_samples, bool) and self.fisher_samples > 0,
-             "a positive int"),
-            ("fisher_min", is_number(self.fisher_min) and self.fisher_min >= 0, ">= 0"),
-            ("variance_eps", is_number(self.variance_eps) and self.variance_eps >= 0, ">= 0"),
-            ("online", isinstance(self.online, bool), "a bool"),
-            ("online_decay", is_number(self.online_decay) and 0 <= self.online_decay <= 1,
-             "in [0, 1]"),
-        ]
-        for name, ok, valid in checks:
-            if not ok:
-                raise ValueError(f"EWCConfig.{name} = {getattr(self, name)!r} is invalid; "
-                                 f"it must be {valid}")
-        check_cap("EWCConfig", self.memory_cap_mb)
+        check_options(self, reg_coef=NON_NEGATIVE, fisher_samples=POSITIVE_INT,
+                      fisher_min=NON_NEGATIVE, variance_eps=NON_NEGATIVE, online=BOOL,
+                      online_decay=FRACTION, memory_cap_mb=MEMORY_CAP)
 
 
 @register("ewc", config=EWCConfig, category="regularisation")

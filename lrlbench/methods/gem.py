@@ -22,7 +22,7 @@ work, since every cotangent runs through every task's graph. At the paper's shap
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import quadprog
@@ -30,15 +30,22 @@ import torch
 from torch import Tensor, nn
 from torch.nn.utils.rnn import pad_sequence
 
-from lrlbench.methods.agem import EpisodicMemoryMethod, flat
-from lrlbench.methods.base import TaskContext
-from lrlbench.methods.ewc import check_taps, tap_linears, trunk_linears
-from lrlbench.methods.l2 import check_cap, is_number
+from lrlbench.methods.common import (
+    MEMORY_CAP,
+    NON_NEGATIVE,
+    POSITIVE_INT,
+    EpisodicMemoryMethod,
+    check_options,
+    check_taps,
+    flat,
+    optional,
+    tap_linears,
+    trunk_linears,
+)
 from lrlbench.methods.registry import register
+from lrlbench.sac.hooks import TaskContext
+from lrlbench.sac.networks import Actor
 from lrlbench.sac.replay import Batch
-
-if TYPE_CHECKING:
-    from lrlbench.sac.agent import SACAgent
 
 
 @dataclass(frozen=True)
@@ -60,18 +67,9 @@ class GEMConfig:
     stay under it."""
 
     def __post_init__(self) -> None:
-        for name in ("memory_per_task", "memory_batch_size"):
-            value = getattr(self, name)
-            if value is None and name == "memory_batch_size":
-                continue
-            if not (isinstance(value, int) and not isinstance(value, bool) and value > 0):
-                raise ValueError(f"GEMConfig.{name} = {value!r} is invalid; "
-                                 "it must be a positive int")
-        for name in ("memory_strength", "qp_eps"):
-            value = getattr(self, name)
-            if not (is_number(value) and value >= 0):
-                raise ValueError(f"GEMConfig.{name} = {value!r} is invalid; it must be >= 0")
-        check_cap("GEMConfig", self.memory_cap_mb)
+        check_options(self, memory_per_task=POSITIVE_INT,
+                      memory_batch_size=optional(POSITIVE_INT), memory_strength=NON_NEGATIVE,
+                      qp_eps=NON_NEGATIVE, memory_cap_mb=MEMORY_CAP)
 
 
 class PastGradients(NamedTuple):
@@ -110,11 +108,9 @@ class GEM(EpisodicMemoryMethod):
     def __init__(self, config: GEMConfig) -> None:
         super().__init__(config)
         self._layout: _TrunkLayout | None = None
-        self._whole: dict[int, Batch] = {}  # whole-memory batches, rebuilt when memories change
 
-    def _trunk_layout(self, agent: SACAgent) -> _TrunkLayout:
+    def _trunk_layout(self, actor: Actor) -> _TrunkLayout:
         if self._layout is None:
-            actor = agent.actor
             linears = trunk_linears(actor)
             params = list(actor.trunk.parameters())
             self._layout = _TrunkLayout(
@@ -127,12 +123,7 @@ class GEM(EpisodicMemoryMethod):
         size = self.config.memory_batch_size
         if size is not None:
             return self.memory.sample(task, size, generator)
-        if task not in self._whole:
-            buf = self.memory.memories[task]
-            n = len(buf)
-            self._whole[task] = Batch(buf.obs[:n], buf.action[:n], buf.reward[:n],
-                                      buf.next_obs[:n], buf.terminated[:n])
-        return self._whole[task]
+        return self.memory.whole(task)
 
     def past_gradients(self, ctx: TaskContext) -> PastGradients:
         """g_k of every past task k, from one backward pass (see the module docstring).
@@ -140,8 +131,8 @@ class GEM(EpisodicMemoryMethod):
         Batches (when sampled) and policy noise come from the agent's generator.
         """
         agent = ctx.agent
-        layout = self._trunk_layout(agent)
-        past = self._past(ctx.task)
+        layout = self._trunk_layout(agent.actor)
+        past = self.past_tasks(ctx.task)
         losses, taps = [], []
         for k in past:
             with tap_linears(layout.linears) as task_taps:
@@ -169,10 +160,10 @@ class GEM(EpisodicMemoryMethod):
         return PastGradients(past, trunk, [[next(head_grads) for _ in h] for h in heads])
 
     def transform_grads(self, params: list[Tensor], ctx: TaskContext) -> None:
-        if not self._past(ctx.task):
+        if not self.past_tasks(ctx.task):
             return
         past = self.past_gradients(ctx)
-        layout = self._trunk_layout(ctx.agent)
+        layout = self._trunk_layout(ctx.agent.actor)
         grads = [p.grad for p in layout.params]
         g_trunk = flat(grads)
         if not bool((past.trunk @ g_trunk < 0).any()):  # the one host sync
@@ -190,6 +181,3 @@ class GEM(EpisodicMemoryMethod):
         for k, coef, head_grads in zip(past.tasks, v.tolist(), past.heads, strict=True):
             for p, grad in zip(heads[k].parameters(), head_grads, strict=True):
                 p.grad = coef * grad
-
-    def memory_changed(self) -> None:
-        self._whole = {}

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 
 from torch import Tensor, nn
 
-from lrlbench.methods.base import Method
 from lrlbench.methods.registry import register
+from lrlbench.sac.hooks import Method
 from lrlbench.sac.networks import Actor, ActorSpec, build_trunk
 
 

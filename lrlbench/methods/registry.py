@@ -1,5 +1,5 @@
 """Name → method class and config dataclass. A new method is one file in this package that
-decorates its class with `@register(...)`; `lrlbench.methods` imports every module here."""
+decorates its class with `@register(...)`; `available()` imports every module here."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from lrlbench.methods.base import Method
+from lrlbench.sac.hooks import Method
 
 CATEGORIES = ("baseline", "regularisation", "gradient", "memory", "expansion")
 
@@ -27,8 +27,9 @@ class MethodInfo:
     category: str
     summary: str
 
-    def build(self, overrides: dict[str, Any] | None = None) -> Method:
-        """An instance with its config's defaults, `overrides` applied and validated."""
+    def config(self, overrides: dict[str, Any] | None = None) -> Any:
+        """The method's config: its defaults with `overrides` applied and validated (the
+        config dataclass checks its own values), without building the method."""
         fields = {f.name: f for f in dataclasses.fields(self.config_cls)}
         for key in overrides or {}:
             if key not in fields:
@@ -36,7 +37,11 @@ class MethodInfo:
                 raise UnknownMethodError(
                     f"method {self.name!r} has no option {key!r}; valid: {valid}"
                 )
-        return self.cls(self.config_cls(**(overrides or {})))
+        return self.config_cls(**(overrides or {}))
+
+    def build(self, overrides: dict[str, Any] | None = None) -> Method:
+        """An instance built from `config(overrides)`."""
+        return self.cls(self.config(overrides))
 
 
 _REGISTRY: dict[str, MethodInfo] = {}
@@ -62,7 +67,8 @@ def _discover() -> None:
     import lrlbench.methods as package
 
     for module in pkgutil.iter_modules(package.__path__):
-        if module.name not in ("base", "registry"):
+        # Method modules only: not this one, nor subpackages (``common``).
+        if not module.ispkg and module.name != "registry":
             importlib.import_module(f"{package.__name__}.{module.name}")
 
 

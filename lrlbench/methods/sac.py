@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from lrlbench.methods.base import Method
 from lrlbench.methods.registry import register
+from lrlbench.sac.hooks import Method
 
 
 @dataclass(frozen=True)

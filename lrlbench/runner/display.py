@@ -12,7 +12,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from lrlbench.db.store import JobRow
+from lrlbench.db import JobRow, JobState
 from lrlbench.runner.experiment import Protocol
 
 
@@ -37,16 +37,16 @@ class JobsDisplay:
         self.progress.__exit__(*exc)
 
     def update(self, jobs: list[JobRow]) -> None:
-        steps = self.protocol.sac.steps_per_task
-        done = sum(j.state in ("done", "failed") for j in jobs)
+        steps = self.protocol.steps_per_task
+        done = sum(j.state in (JobState.DONE, JobState.FAILED) for j in jobs)
         if self.overall is None:
             self.overall = self.progress.add_task("all jobs", total=len(jobs), info="")
-        failed = sum(j.state == "failed" for j in jobs)
+        failed = sum(j.state == JobState.FAILED for j in jobs)
         self.progress.update(self.overall, completed=done,
                              info=f"{done}/{len(jobs)} finished, {failed} failed")
         for j in jobs:
             total = steps * len(j.order)
-            if j.state == "running":
+            if j.state == JobState.RUNNING:
                 info = (f"task {min(j.task_index + 1, len(j.order))}/{len(j.order)} "
                         f"{j.steps_per_s or 0:5.0f} steps/s")
                 if j.id not in self.bars:
@@ -56,7 +56,8 @@ class JobsDisplay:
             elif j.id in self.bars:
                 self.progress.remove_task(self.bars.pop(j.id))
             if not self.live and self.last_state.get(j.id) != j.state:
-                extra = f": {j.error.splitlines()[0]}" if j.state == "failed" and j.error else ""
+                has_error = j.state == JobState.FAILED and j.error
+                extra = f": {j.error.splitlines()[0]}" if has_error else ""
                 self.console.print(f"job {j.id} ({j.method}, {j.order_id}, seed {j.seed}) "
                                    f"{j.state}{extra}", highlight=False)
             self.last_state[j.id] = j.state

@@ -5,14 +5,16 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-import time
+import signal
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
+from multiprocessing.process import BaseProcess
 from pathlib import Path
 
 from rich.console import Console
 
-from lrlbench.db.store import Store
+from lrlbench.db import JobRow, JobState, Store
 from lrlbench.runner.display import JobsDisplay
 from lrlbench.runner.experiment import Protocol
 from lrlbench.runner.worker import worker_main
@@ -37,7 +39,13 @@ def thread_limits(threads: int) -> Iterator[None]:
 
 def run_local(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: Path,
               workers: int, console: Console, *, threads: int = 1, poll_s: float = 1.0) -> str:
-    """Run every unfinished job of the experiment; returns 'done' or 'interrupted'."""
+    """Run every unfinished job of the experiment; returns its `outcome`.
+
+    A SIGINT or SIGTERM sent to this process alone (as `timeout`, systemd and batch
+    schedulers send it, not a terminal's Ctrl-C to the whole group) is passed on to the
+    workers, which checkpoint and put their jobs back to pending. A worker that dies is
+    reported, and the others go on.
+    """
     ctx = mp.get_context("spawn")
     procs = [ctx.Process(target=worker_main, name=f"lrlbench-worker-{n}",
                          args=(url, experiment_id, protocol, str(checkpoint_dir), threads))
@@ -45,19 +53,55 @@ def run_local(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: 
     with thread_limits(threads):
         for p in procs:
             p.start()
+    stop = threading.Event()
+
+    def forward(signum: int, _frame: object) -> None:
+        if not stop.is_set():
+            console.print("[yellow]interrupted: workers are checkpointing their jobs…[/]")
+        stop.set()
+        for p in procs:
+            if p.pid is not None and p.is_alive():
+                os.kill(p.pid, signum)
+
+    previous = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
     store = Store(url)
     display = JobsDisplay(console, protocol)
-    interrupted = False
+    reported: set[int] = set()
     try:
         with display:
             while any(p.is_alive() for p in procs):
                 display.update(store.jobs(experiment_id))
-                time.sleep(poll_s)
+                _report_dead(procs, reported, console)
+                stop.wait(poll_s)
             display.update(store.jobs(experiment_id))
-    except KeyboardInterrupt:
-        interrupted = True
-        console.print("[yellow]interrupted: workers are checkpointing their jobs…[/]")
-    for p in procs:
-        p.join()
-    states = {j.state for j in store.jobs(experiment_id)}
-    return "interrupted" if interrupted or "pending" in states else "done"
+            _report_dead(procs, reported, console)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        for p in procs:
+            p.join()
+    return outcome(store.jobs(experiment_id), interrupted=stop.is_set())
+
+
+def outcome(jobs: list[JobRow], *, interrupted: bool) -> str:
+    """What a run came to: 'interrupted', 'incomplete' (jobs left unfinished: their workers
+    died), 'failed' (some job failed) or 'done' (every job of the grid finished)."""
+    states = {j.state for j in jobs}
+    if interrupted:
+        return "interrupted"
+    if states & {JobState.PENDING, JobState.RUNNING}:
+        return "incomplete"
+    return "failed" if JobState.FAILED in states else "done"
+
+
+def _report_dead(procs: list[BaseProcess], reported: set[int], console: Console) -> None:
+    """One line for each worker that ended abnormally (killed, out of memory, crashed)."""
+    for n, p in enumerate(procs):
+        if n in reported or p.is_alive() or p.exitcode in (0, None):
+            continue
+        reported.add(n)
+        how = (f"was killed by signal {-p.exitcode}" if p.exitcode < 0
+               else f"exited with code {p.exitcode}")
+        alive = sum(q.is_alive() for q in procs)
+        console.print(f"[red]worker {n} (pid {p.pid}) {how}[/]; its job goes back to the "
+                      f"queue when its lease expires; {alive} worker(s) left", highlight=False)

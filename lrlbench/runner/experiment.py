@@ -11,15 +11,18 @@ import dataclasses
 import hashlib
 import importlib.resources
 import json
+import os
 import tomllib
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
-from lrlbench.db.store import JobSpec
-from lrlbench.envs import Suite, SuiteError
+from lrlbench.db import JobSpec
+from lrlbench.envs import FlatEnv, Suite, SuiteError
 from lrlbench.methods import registry
-from lrlbench.methods.base import Method
+from lrlbench.runner.engine import Schedule
 from lrlbench.sac.config import SACConfig
+from lrlbench.sac.hooks import Method
 
 PRESETS_FILE = "presets.toml"
 PROTOCOL_KEYS = ("steps_per_task", "eval_every", "n_eval_episodes", "checkpoint_every",
@@ -37,16 +40,20 @@ class Protocol:
     suite: Suite
     sac: SACConfig
     method_options: dict[str, dict[str, Any]]
+    steps_per_task: int
     eval_every: int
     n_eval_episodes: int
     checkpoint_every: int
     lease_seconds: float = 120.0
 
     def to_dict(self) -> dict[str, Any]:
+        """The stored form. `steps_per_task` is stored in the "sac" section, where experiments
+        made before it moved to the protocol keep it, so their hashes (and so their default
+        names) are unchanged and `resume` accepts them."""
         return {
             "suite": {"name": self.suite.name, "sha256": suite_hash(self.suite),
                       "path": self.suite.path},
-            "sac": self.sac.to_dict(),
+            "sac": {**self.sac.to_dict(), "steps_per_task": self.steps_per_task},
             "method_options": self.method_options,
             "eval_every": self.eval_every,
             "n_eval_episodes": self.n_eval_episodes,
@@ -55,10 +62,22 @@ class Protocol:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], suite: Suite) -> Protocol:
-        """Rebuild a stored protocol; `suite` is the suite file loaded again from its path."""
-        return cls(suite=suite, sac=SACConfig.from_dict(d["sac"]),
-                   method_options=d["method_options"], eval_every=d["eval_every"],
-                   n_eval_episodes=d["n_eval_episodes"], checkpoint_every=d["checkpoint_every"])
+        """Rebuild a stored protocol; `suite` is the suite file loaded again from its path.
+
+        Every method option is checked again (as `run` checks them), so a stored protocol
+        that this version cannot run is refused before any job starts.
+        """
+        sac = dict(d["sac"])
+        steps = sac.pop("steps_per_task", None)
+        try:
+            protocol = cls(suite=suite, sac=SACConfig.from_dict(sac),
+                           method_options=d["method_options"], steps_per_task=steps,
+                           eval_every=d["eval_every"], n_eval_episodes=d["n_eval_episodes"],
+                           checkpoint_every=d["checkpoint_every"])
+        except (TypeError, ValueError) as e:
+            raise ExperimentError(f"the stored protocol is invalid here: {e}") from None
+        check_method_options(protocol.method_options)
+        return protocol
 
     def config_hash(self) -> str:
         """Hash of what decides the numbers (the suite file's path and lease excluded)."""
@@ -68,6 +87,13 @@ class Protocol:
 
     def build_method(self, name: str) -> Method:
         return registry.get(name).build(self.method_options.get(name))
+
+    def schedule(self) -> Schedule:
+        """The engine's view: steps, evaluations and checkpoints of every task."""
+        return Schedule(steps_per_task=self.steps_per_task, eval_every=self.eval_every,
+                        n_eval_episodes=self.n_eval_episodes,
+                        checkpoint_every=self.checkpoint_every,
+                        episode_steps=self.suite.timing.episode_steps)
 
 
 @dataclass
@@ -98,7 +124,7 @@ def parse_sets(items: list[str]) -> dict[str, dict[str, Any]]:
         section, dot, name = key.strip().partition(".")
         if not sep or not dot or not section or not name:
             raise ExperimentError(f"malformed --set {item!r}; expected section.key=value, "
-                                  "e.g. sac.batch_size=128 or ewc.lam=1e4")
+                                  "e.g. sac.batch_size=128 or ewc.reg_coef=1e4")
         try:
             value = tomllib.loads(f"v = {raw.strip()}")["v"]
         except tomllib.TOMLDecodeError:
@@ -121,7 +147,8 @@ def resolve_methods(names: list[str]) -> list[str]:
 
 def resolve_orders(suite: Suite, tasks: list[str], n_orders: int | None,
                    explicit: list[str] | None) -> dict[str, tuple[str, ...]]:
-    """The orders to run: an explicit one, or the suite's first N restricted to `tasks`."""
+    """The orders to run: an explicit one, or the suite's first N restricted to `tasks`, each
+    distinct order once."""
     try:
         if explicit:
             order = suite.check_order(explicit)
@@ -137,7 +164,26 @@ def resolve_orders(suite: Suite, tasks: list[str], n_orders: int | None,
         raise ExperimentError(f"--orders {n} is out of range; the suite has {len(available)} "
                               f"orders ({', '.join(available)})")
     chosen = set(tasks)
-    return {k: tuple(t for t in suite.orders[k] if t in chosen) for k in available[:n]}
+    restricted = {k: tuple(t for t in suite.orders[k] if t in chosen) for k in available[:n]}
+    # On a subset of the tasks two orders can coincide (any two-task subset has only two
+    # orders): run each distinct order once, under the first name that gives it.
+    distinct: dict[tuple[str, ...], str] = {}
+    for name, order in restricted.items():
+        distinct.setdefault(order, name)
+    return {name: order for order, name in distinct.items()}
+
+
+def check_method_options(options: dict[str, dict[str, Any]]) -> None:
+    """Every method section names a registered method whose config accepts its options."""
+    known = registry.available()
+    for name, values in options.items():
+        if name not in known:
+            raise ExperimentError(f"--set names unknown section {name!r}; valid: sac, runner, "
+                                  f"{', '.join(known)}")
+        try:
+            known[name].config(values)
+        except (TypeError, ValueError) as e:
+            raise ExperimentError(f"--set {name}: {e}") from None
 
 
 def build_protocol(suite: Suite, preset: dict[str, Any], sets: dict[str, dict[str, Any]],
@@ -151,7 +197,6 @@ def build_protocol(suite: Suite, preset: dict[str, Any], sets: dict[str, dict[st
     if unknown:
         raise ExperimentError(f"unknown runner option {unknown[0]!r}; valid: "
                               f"{', '.join(PROTOCOL_KEYS)}")
-    sac_options["steps_per_task"] = runner.pop("steps_per_task")
     sac_fields = {f.name for f in dataclasses.fields(SACConfig)}
     for key in sac_options:
         if key not in sac_fields:
@@ -160,16 +205,8 @@ def build_protocol(suite: Suite, preset: dict[str, Any], sets: dict[str, dict[st
         sac = SACConfig(**sac_options)
     except (TypeError, ValueError) as e:
         raise ExperimentError(str(e)) from None
-    known = registry.available()
-    for name, options in sets.items():
-        if name not in known:
-            raise ExperimentError(f"--set names unknown section {name!r}; valid: sac, runner, "
-                                  f"{', '.join(known)}")
-        try:
-            known[name].build(options)
-        except (TypeError, ValueError) as e:
-            raise ExperimentError(f"--set {name}: {e}") from None
-    for key in ("eval_every", "n_eval_episodes", "checkpoint_every"):
+    check_method_options(sets)
+    for key in ("steps_per_task", "eval_every", "n_eval_episodes", "checkpoint_every"):
         value = runner.get(key)
         if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
             raise ExperimentError(f"{key} must be a positive integer, got {value!r}")
@@ -178,3 +215,59 @@ def build_protocol(suite: Suite, preset: dict[str, Any], sets: dict[str, dict[st
         raise ExperimentError(f"checkpoint_every must be a multiple of the episode length "
                               f"({episode}) so resumes are exact; got {runner['checkpoint_every']}")
     return Protocol(suite=suite, sac=sac, method_options=sets, **runner)
+
+
+PROCESS_BYTES = 600 * 2**20
+"""A worker's own footprint before any replay data: Python, torch, MuJoCo, the networks
+(measured ~440 MB on the paper's shapes; rounded up)."""
+
+
+def job_memory_bytes(protocol: Protocol, n_tasks: int) -> int:
+    """Peak resident memory of one job: the worker itself plus every task's replay buffer as
+    far as it fills (`min(capacity, steps_per_task)` rows; untouched pages cost nothing)."""
+    width = 2 * FlatEnv.observation_dim + FlatEnv.action_dim + 2
+    rows = min(protocol.sac.buffer_capacity, protocol.steps_per_task)
+    return PROCESS_BYTES + n_tasks * rows * width * 4
+
+
+def check_resources(protocol: Protocol, n_tasks: int, workers: int) -> None:
+    """Refuse, before anything is written or spawned, a device this machine does not have or
+    jobs whose memory would not fit: they would only fail one by one inside the workers."""
+    device = protocol.sac.device
+    if device.startswith("cuda"):
+        import torch
+
+        index = int(device.partition(":")[2] or 0)
+        if not torch.cuda.is_available() or index >= torch.cuda.device_count():
+            found = torch.cuda.device_count() if torch.cuda.is_available() else 0
+            raise ExperimentError(f"sac.device = {device!r}, but this machine has {found} CUDA "
+                                  "device(s); use sac.device=cpu")
+    total, available = _memory()
+    width = 2 * FlatEnv.observation_dim + FlatEnv.action_dim + 2
+    buffer = protocol.sac.buffer_capacity * width * 4
+    if buffer > total:
+        raise ExperimentError(f"sac.buffer_capacity = {protocol.sac.buffer_capacity} makes one "
+                              f"task's replay buffer {_gib(buffer)}, more than this machine's "
+                              f"{_gib(total)} of memory")
+    need = workers * job_memory_bytes(protocol, n_tasks)
+    if need > available:
+        raise ExperimentError(f"{workers} worker(s) would need about {_gib(need)} "
+                              f"({_gib(job_memory_bytes(protocol, n_tasks))} per job of "
+                              f"{n_tasks} tasks), but {_gib(available)} is available; use "
+                              "fewer --workers or a smaller sac.buffer_capacity")
+
+
+def _memory() -> tuple[int, int]:
+    """Total and available memory of this machine, in bytes."""
+    total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return total, int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return total, total
+
+
+def _gib(n: int) -> str:
+    return f"{n / 2**30:.1f} GiB"

@@ -6,6 +6,7 @@ Evaluation uses its own environment instance so it never disturbs the training e
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -79,11 +80,13 @@ def train_task(
     on_step: Callable[[TaskProgress], None] | None = None,
     every: int = 0,
     on_every: Callable[[TaskProgress], None] | None = None,
+    stop: threading.Event | None = None,
 ) -> None:
     """Train `agent` on `task` from `start_step` to `steps` environment steps.
 
-    `on_every` runs after every `every`-th step (evaluation, checkpoints); `on_step` after each
-    step that ended an episode or every 100 steps (progress display). An episode's reset happens
+    `on_every` runs after every `every`-th step (evaluation, checkpoints) and, once `stop` is
+    set, after every step (so a stop is handled within one step); `on_step` after each step
+    that ended an episode or every 100 steps (progress display). An episode's reset happens
     lazily at the next step, so a checkpoint taken at an episode boundary (a multiple of the
     episode length) resumes exactly, environment RNG included.
     """
@@ -109,6 +112,7 @@ def train_task(
         progress.step = step + 1
         if on_step is not None and (done or progress.step % 100 == 0):
             on_step(progress)
-        if on_every is not None and every and progress.step % every == 0:
+        if on_every is not None and ((every and progress.step % every == 0)
+                                     or (stop is not None and stop.is_set())):
             on_every(progress)
     agent.end_task(task)

@@ -23,9 +23,9 @@ from typing import Any
 
 from rich.console import Console
 
-from lrlbench.db.models import JobState
-from lrlbench.db.store import Store
+from lrlbench.db import JobState, Store
 from lrlbench.runner.display import JobsDisplay
+from lrlbench.runner.executor import outcome
 from lrlbench.runner.experiment import Protocol
 from lrlbench.runner.worker import run_claimed, worker_name
 
@@ -56,7 +56,8 @@ def run_job_task(url: str, experiment_id: int, job_id: int, protocol: Protocol,
                     return str(state)
                 stop.wait(poll_s)  # another worker holds a live lease: wait for it to end
                 continue
-            outcome = run_claimed(store, url, job, protocol, Path(checkpoint_dir), stop)
+            outcome = run_claimed(store, url, experiment_id, job, protocol, Path(checkpoint_dir),
+                                  stop)
             if outcome != "lease lost":
                 return outcome
         return "interrupted"
@@ -146,10 +147,9 @@ class RayCluster:
                     _settle(ray, ref, refs[ref], console)
         finally:
             signal.signal(signal.SIGINT, previous)
-        states = {j.state for j in store.jobs(experiment_id)}
+        jobs = store.jobs(experiment_id)
         store.close()
-        return ("interrupted" if interrupted.is_set() or JobState.PENDING in states
-                else "done")
+        return outcome(jobs, interrupted=interrupted.is_set())
 
 
 def _check_reachable(address: str) -> None:

@@ -1,38 +1,35 @@
-"""A worker process: claim a job from the database, train it task by task, write every
-evaluation, checkpoint, and repeat until no job is left.
+"""A worker process: claim a job from the database, run it through the lifelong engine with a
+database sink, and repeat until no job is left.
 
-Exactness on resume: checkpoints are taken only at episode boundaries (the training loop
-resets lazily), evaluations reseed their environments and use the deterministic policy, so
-they never touch the training RNG streams. A heartbeat thread renews the job's lease; once the
-lease has been taken over, every write is refused by the database (fencing on `attempt`) and
-the worker abandons the job at the next episode boundary.
+A heartbeat thread renews the job's lease; once the lease has been taken over, every write is
+refused by the database (fencing on `attempt`) and the worker abandons the job at the next
+episode boundary.
 """
 
 from __future__ import annotations
 
-import math
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 import traceback
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-from lrlbench.db.store import ClaimedJob, EvalRow, Store, TrainRow
+from lrlbench.db import ClaimedJob, EvalRow, JobState, Store, TrainRow
+from lrlbench.envs import FlatEnv
 from lrlbench.runner import checkpoint
+from lrlbench.runner.engine import Interrupted, LifelongRun, task_envs
 from lrlbench.runner.experiment import Protocol
-from lrlbench.runner.loop import TaskProgress, evaluate_task, train_task
-from lrlbench.runner.sequence import env_seed, make_envs
+from lrlbench.runner.loop import TaskProgress
 
 
 class LeaseLost(RuntimeError):
     """Another worker took this job over (our lease expired); stop without writing."""
-
-
-class Interrupted(RuntimeError):
-    """Ctrl-C: the job was checkpointed and goes back to pending."""
 
 
 @dataclass
@@ -46,7 +43,18 @@ class Progress:
 
 
 def checkpoint_path(checkpoint_dir: Path, job: ClaimedJob) -> Path:
-    return checkpoint_dir / f"job{job.id}.pt"
+    """One file per attempt: a worker that lost its lease may still write its own file, but
+    never the one the database points the job's next attempt to."""
+    return checkpoint_dir / f"job{job.id}-attempt{job.attempt}.pt"
+
+
+def job_identity(store: Store, experiment_id: int, protocol: Protocol,
+                 job: ClaimedJob) -> checkpoint.Identity:
+    """What this job's checkpoints must say they belong to."""
+    return checkpoint.Identity(database=store.database_id(),
+                               experiment=store.experiment(experiment_id).name, job_id=job.id,
+                               protocol_hash=protocol.config_hash(), method=job.method,
+                               order=tuple(job.order), seed=job.seed)
 
 
 def worker_name() -> str:
@@ -69,110 +77,98 @@ def _heartbeat(url: str, job: ClaimedJob, progress: Progress, lease_s: float,
         store.close()  # one connection per job would pile up on a server over days
 
 
+class DatabaseSink:
+    """The engine's output for a claimed job: rows and checkpoints into the results database,
+    every write fenced on the job's attempt, progress shared with the heartbeat thread."""
+
+    def __init__(self, store: Store, job: ClaimedJob, identity: checkpoint.Identity,
+                 checkpoint_file: Path, progress: Progress) -> None:
+        self.store, self.job, self.identity, self.checkpoint_file, self.progress = (
+            store, job, identity, checkpoint_file, progress)
+        self._started, self._steps_at_start = time.perf_counter(), progress.step
+
+    def _fenced(self, ok: bool) -> None:
+        if not ok:
+            raise LeaseLost(f"job {self.job.id} was taken over by another worker")
+
+    def write_evaluations(self, rows: Sequence[EvalRow]) -> None:
+        self._fenced(self.store.write_evaluations(self.job.id, self.job.attempt, rows))
+
+    def write_train_log(self, rows: Sequence[TrainRow]) -> None:
+        self._fenced(self.store.write_train_log(self.job.id, self.job.attempt, rows))
+
+    def save_checkpoint(self, state: dict[str, Any]) -> None:
+        checkpoint.save(self.checkpoint_file, state, self.identity, self.job.attempt)
+        self._fenced(self.store.set_checkpoint(self.job.id, self.job.attempt,
+                                               str(self.checkpoint_file)))
+        previous = self.job.checkpoint
+        if previous and Path(previous) != self.checkpoint_file:
+            Path(previous).unlink(missing_ok=True)  # the attempt resumed from it; now superseded
+
+    def on_episode(self, task_index: int, progress: TaskProgress, global_step: int) -> None:
+        if self.progress.lost.is_set():
+            raise LeaseLost(f"job {self.job.id} lost its lease")
+        elapsed = time.perf_counter() - self._started
+        self.progress.task_index, self.progress.step = task_index, global_step
+        self.progress.steps_per_s = (global_step - self._steps_at_start) / max(elapsed, 1e-9)
+
+    def finish(self, global_step: int, lease_seconds: float) -> None:
+        """Last heartbeat with the final position, then mark the job done."""
+        self._fenced(self.store.heartbeat(
+            self.job.id, self.job.attempt, task_index=len(self.job.order) - 1,
+            step=global_step, steps_per_s=self.progress.steps_per_s,
+            lease_seconds=lease_seconds))
+        self._fenced(self.store.finish_job(self.job.id, self.job.attempt))
+
+
+def resume_state(job: ClaimedJob, identity: checkpoint.Identity) -> dict[str, Any] | None:
+    """The state to resume from: the job's last checkpoint, if it is whole and its own.
+
+    A checkpoint of another job (a file copied between jobs, or another database sharing the
+    checkpoint folder) is refused with one line on stderr and the job restarts from scratch:
+    every row it writes again is the same (same seed) and replayed writes are idempotent, so
+    the stored results end up exactly those of this job. A damaged file fails the job, which
+    keeps what it has stored (`resume` names the file to delete)."""
+    if not job.checkpoint or not Path(job.checkpoint).exists():
+        return None
+    try:
+        return checkpoint.load(Path(job.checkpoint), identity, job.attempt)
+    except checkpoint.ForeignCheckpointError as e:
+        print(f"lrlbench: {e}; job {job.id} restarts from scratch", file=sys.stderr)
+        return None
+
+
 def run_job(store: Store, url: str, job: ClaimedJob, protocol: Protocol, checkpoint_dir: Path,
-            stop_requested: threading.Event) -> None:
+            stop_requested: threading.Event, identity: checkpoint.Identity) -> None:
     """Train one claimed job to the end (or until interrupted / taken over)."""
     from lrlbench.sac.agent import SACAgent
 
-    suite, cfg = protocol.suite, protocol.sac
-    method = protocol.build_method(job.method)
-    order = tuple(job.order)
-    k = len(order)
-    train_envs, eval_envs = make_envs(order, suite, job.seed)
-    agent = SACAgent(train_envs[0].observation_dim, train_envs[0].action_dim, k, cfg,
-                     seed=job.seed, method=method)
-    ckpt = checkpoint_path(checkpoint_dir, job)
-    task_index, start_step = 0, 0
-    if job.checkpoint and Path(job.checkpoint).exists():
-        state = checkpoint.load(Path(job.checkpoint))
-        agent.load_state_dict(state["agent"])
-        for env, env_state in zip(train_envs, state["envs"], strict=True):
-            env.set_state(env_state)
-        task_index, start_step = state["task_index"], state["step"]
-
-    progress = Progress(task_index=task_index, step=agent.env_steps)
+    tasks = task_envs(job.order, protocol.suite, job.seed)
+    agent = SACAgent(FlatEnv.observation_dim, FlatEnv.action_dim, len(tasks), protocol.sac,
+                     seed=job.seed, method=protocol.build_method(job.method))
+    state = resume_state(job, identity)
+    progress = Progress(task_index=state["task_index"] if state else 0,
+                        step=state["agent"]["env_steps"] if state else 0)
     stop_heartbeat = threading.Event()
     beat = threading.Thread(target=_heartbeat, daemon=True,
                             args=(url, job, progress, protocol.lease_seconds, stop_heartbeat))
     beat.start()
-    pending_log: list[TrainRow] = []
-    t_start, steps_at_start = time.perf_counter(), agent.env_steps
-
-    def fenced(ok: bool) -> None:
-        if not ok:
-            raise LeaseLost(f"job {job.id} was taken over by another worker")
-
-    def evaluate_all(kind: str, trained: int) -> None:
-        rows = []
-        for j, env in enumerate(eval_envs):
-            res = evaluate_task(agent, env, j, protocol.n_eval_episodes,
-                                env_seed(job.seed, j, True))
-            rows.append(EvalRow(kind=kind, trained_task_index=trained, eval_task_index=j,
-                                eval_task_id=order[j], global_step=agent.env_steps,
-                                mean_return=res.mean_return, std_return=res.std_return,
-                                success_rate=res.success_rate, n_episodes=res.n_episodes))
-        fenced(store.write_evaluations(job.id, job.attempt, rows))
-
-    def save_checkpoint(i: int, step: int) -> None:
-        checkpoint.save(ckpt, {"agent": agent.state_dict(), "task_index": i, "step": step,
-                               "envs": [env.get_state() for env in train_envs]})
-        fenced(store.set_checkpoint(job.id, job.attempt, str(ckpt)))
-
-    def flush_log() -> None:
-        if pending_log:
-            fenced(store.write_train_log(job.id, job.attempt, pending_log))
-            pending_log.clear()
-
-    def at_episode_end(i: int, p: TaskProgress) -> None:
-        if progress.lost.is_set():
-            raise LeaseLost(f"job {job.id} lost its lease")
-        elapsed = time.perf_counter() - t_start
-        progress.task_index, progress.step = i, agent.env_steps
-        progress.steps_per_s = (agent.env_steps - steps_at_start) / max(elapsed, 1e-9)
-        losses = p.losses or {}
-        if losses and not all(math.isfinite(v) for v in losses.values()):
-            bad = {k: v for k, v in losses.items() if not math.isfinite(v)}
-            raise FloatingPointError(f"non-finite loss at task {i}, step {p.step}: {bad}")
-        pending_log.append(TrainRow(global_step=agent.env_steps, task_index=i,
-                                    metrics={"episode_return": p.episode_return, **losses}))
-        if p.step % protocol.eval_every == 0 and p.step < p.steps:
-            evaluate_all("periodic", i)
-        due = p.step % protocol.checkpoint_every == 0 and p.step < p.steps
-        if due or stop_requested.is_set():
-            flush_log()
-            save_checkpoint(i, p.step)
-        if stop_requested.is_set():
-            raise Interrupted
-
+    sink = DatabaseSink(store, job, identity, checkpoint_path(checkpoint_dir, job), progress)
     try:
-        if task_index == 0 and start_step == 0:
-            evaluate_all("initial", -1)
-        for i in range(task_index, k):
-            if method.trains:
-                train_task(agent, train_envs[i], i, cfg.steps_per_task,
-                           start_step=start_step if i == task_index else 0,
-                           every=suite.timing.episode_steps,
-                           on_every=lambda p, i=i: at_episode_end(i, p))
-            flush_log()
-            evaluate_all("final", i)
-            save_checkpoint(i + 1, 0)
-            if stop_requested.is_set() and i + 1 < k:
-                raise Interrupted
-        fenced(store.heartbeat(job.id, job.attempt, task_index=k - 1, step=agent.env_steps,
-                               steps_per_s=progress.steps_per_s,
-                               lease_seconds=protocol.lease_seconds))
-        fenced(store.finish_job(job.id, job.attempt))
+        LifelongRun(agent, tasks, protocol.schedule(), sink, stop_requested).run(state)
+        sink.finish(agent.env_steps, protocol.lease_seconds)
     finally:
         stop_heartbeat.set()
 
 
-def run_claimed(store: Store, url: str, job: ClaimedJob, protocol: Protocol,
+def run_claimed(store: Store, url: str, experiment_id: int, job: ClaimedJob, protocol: Protocol,
                 checkpoint_dir: Path, stop: threading.Event) -> str:
     """Run a claimed job and settle it in the database; returns what became of it:
     'done', 'failed' (the error and traceback are stored), 'interrupted' (checkpointed, back
     to pending) or 'lease lost' (another worker owns it now; nothing more was written)."""
     try:
-        run_job(store, url, job, protocol, checkpoint_dir, stop)
+        run_job(store, url, job, protocol, checkpoint_dir, stop,
+                job_identity(store, experiment_id, protocol, job))
     except Interrupted:
         store.release_job(job.id, job.attempt)
         return "interrupted"
@@ -200,9 +196,10 @@ def worker_main(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir
         job = store.claim_job(experiment_id, name, protocol.lease_seconds)
         if job is None:
             states = {j.state for j in store.jobs(experiment_id)}
-            if "pending" in states or "running" in states:  # a lease may still expire
+            if states & {JobState.PENDING, JobState.RUNNING}:  # a lease may still expire
                 stop.wait(poll_s)
                 continue
             return
-        if run_claimed(store, url, job, protocol, Path(checkpoint_dir), stop) == "interrupted":
+        outcome = run_claimed(store, url, experiment_id, job, protocol, Path(checkpoint_dir), stop)
+        if outcome == "interrupted":
             return

@@ -1,8 +1,10 @@
 """The Soft Actor-Critic engine: a shared multi-head actor, per-task critics and buffers.
 
-Modules: ``agent`` (``SACAgent``, the entry point), ``config`` (``SACConfig``), ``networks``
-(``Actor``, ``ActorSpec``, ``TwinQ``), ``replay`` (``ReplayBuffer``, ``Batch``). Lifelong
-methods plug in through ``lrlbench.methods.base.Method``. Nothing is re-exported here, so
-importing one module (say ``replay`` from a method) never drags in ``agent`` and the import
-cycle agent -> methods -> replay cannot form.
+It owns the learning step and the interface lifelong methods plug into: ``agent``
+(``SACAgent``, the entry point, and the public surface methods use: ``autocast``,
+``actor_loss``, ``past_actor_loss``, ``buffers``, ``generator``), ``hooks`` (``Method``,
+``TaskContext``: the hook interface), ``networks`` (``Actor``, ``ActorSpec``, ``TwinQ``,
+``StackedTwinQ``), ``replay`` (``ReplayBuffer``, ``Batch``) and ``config`` (``SACConfig``). It
+imports nothing from ``lrlbench.methods``: methods depend on the engine, never the reverse.
+Nothing is re-exported here, so importing one module never drags in the others.
 """

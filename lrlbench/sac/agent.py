@@ -6,15 +6,16 @@ import contextlib
 import copy
 import math
 import random
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from lrlbench.methods.base import Method, TaskContext, overridden_hooks
 from lrlbench.sac.config import SACConfig
-from lrlbench.sac.networks import Actor, ActorSpec, TwinQ
+from lrlbench.sac.hooks import Method, TaskContext, overridden_hooks
+from lrlbench.sac.networks import Actor, ActorSpec, StackedTwinQ, TwinQ, squashed_gaussian
 from lrlbench.sac.replay import Batch, ReplayBuffer
 
 CHECKPOINT_FORMAT = 1
@@ -27,6 +28,7 @@ class SACAgent:
     on; each task has its own twin critic, target critic, optimiser, temperature and replay
     buffer. All randomness comes from ``generator`` (torch) and ``np_rng`` (numpy), both
     seeded from ``seed`` and saved in checkpoints, so runs and resumed runs are bit-identical.
+    Methods use its public members only (see ``lrlbench.sac.hooks.TaskContext``).
     """
 
     def __init__(
@@ -86,6 +88,9 @@ class SACAgent:
         self.num_updates = 0
         self.context = TaskContext(task=0, agent=self)
         self._hooks = overridden_hooks(self.method)
+        # past_actor_loss's frozen snapshot of some tasks' critics and temperatures, dropped
+        # when one of those tasks trains or a checkpoint is loaded.
+        self._past: tuple[tuple[int, ...], StackedTwinQ, Tensor | float] | None = None
         # act() writes observations into this preallocated row through a numpy view (cheaper
         # than torch.from_numpy, and read-only env arrays trigger no warning), then moves it
         # to the device only if that is not the CPU.
@@ -164,7 +169,8 @@ class SACAgent:
         # A Python float in fixed mode keeps the hot path free of an extra tensor op.
         return self.log_alpha[task].detach().exp() if self.auto_alpha else self.config.alpha
 
-    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
+    def autocast(self) -> contextlib.AbstractContextManager[Any]:
+        """The precision context of every network forward pass (bf16 autocast or none)."""
         if self.config.precision == "bf16":
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
@@ -174,7 +180,7 @@ class SACAgent:
         if alpha is None:
             alpha = self._alpha_value(task)
         with torch.no_grad():
-            with self._autocast():
+            with self.autocast():
                 next_action, next_log_prob = self.actor.sample(batch.next_obs, task, self.generator)
                 next_q = self.critic_targets[task](batch.next_obs, next_action)
             soft_value = torch.minimum(next_q[0], next_q[1]) - alpha * next_log_prob
@@ -182,13 +188,13 @@ class SACAgent:
 
     def critic_loss(self, task: int, batch: Batch, target: Tensor) -> tuple[Tensor, Tensor]:
         """MSE(Q1, target) + MSE(Q2, target) of ``task``'s critic, and the (2, batch) Q values."""
-        with self._autocast():
+        with self.autocast():
             q = self.critics[task](batch.obs, batch.action)
         return (q - target).square().mean(dim=1).sum(), q
 
     def _actor_loss(self, task: int, obs: Tensor, alpha: Tensor | float) -> tuple[Tensor, Tensor]:
         """SAC actor loss and log pi; the critic is evaluated with detached weights."""
-        with self._autocast():
+        with self.autocast():
             action, log_prob = self.actor.sample(obs, task, self.generator)
             q = self.critics[task](obs, action, detach_params=True)
         return (alpha * log_prob - torch.minimum(q[0], q[1])).mean(), log_prob
@@ -196,9 +202,36 @@ class SACAgent:
     def actor_loss(self, task: int, batch: Batch) -> Tensor:
         """alpha log pi - min Q on ``batch`` with ``task``'s head and (frozen) critic.
 
-        For methods that replay past tasks (ER, GEM, A-GEM); gradients reach the actor only.
+        For methods that need one task's loss (GEM, A-GEM); gradients reach the actor only.
         """
         return self._actor_loss(task, batch.obs, self._alpha_value(task))[0]
+
+    def past_actor_loss(self, tasks: Sequence[int], obs: Tensor, noise: Tensor | None = None
+                        ) -> Tensor:
+        """Mean over all rows of ``alpha_k log pi_k - min Q^k``, row block k of ``obs``
+        (K, m, obs) through task ``tasks[k]``'s head, frozen critic and temperature.
+
+        One batched pass for all K tasks (one trunk pass, one matmul per head and critic
+        layer); for methods that replay past tasks (ER, CLOS). ``noise`` (K, m, act) is drawn
+        from ``generator`` unless given. Gradients reach the actor only.
+        """
+        critics, alpha = self._past_critics(tuple(tasks))
+        with self.autocast():
+            features = self.actor.stacked_features(obs, tasks)
+            mean, log_std = self.actor.stacked_head(features, tasks)
+        if noise is None:
+            noise = torch.randn(mean.shape, generator=self.generator, device=mean.device)
+        action, log_prob = squashed_gaussian(mean, log_std, noise)
+        with self.autocast():
+            min_q = critics.min_q(obs, action)
+        return (alpha * log_prob - min_q).mean()
+
+    def _past_critics(self, tasks: tuple[int, ...]) -> tuple[StackedTwinQ, Tensor | float]:
+        if self._past is None or self._past[0] != tasks:
+            alpha = (torch.stack([self.log_alpha[k].detach().exp() for k in tasks]).unsqueeze(1)
+                     if self.auto_alpha else self.config.alpha)
+            self._past = (tasks, StackedTwinQ([self.critics[k] for k in tasks]), alpha)
+        return self._past[1], self._past[2]
 
     # ----------------------------------------------------------------- update
     def update(self, task: int) -> dict[str, float]:
@@ -218,6 +251,8 @@ class SACAgent:
         critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         critic_optimizer.step()
+        if self._past is not None and task in self._past[0]:
+            self._past = None
 
         # Actor.
         ctx = self._ctx(task) if hooks else self.context
@@ -329,16 +364,7 @@ class SACAgent:
         py = state["python_rng"]
         random.setstate((py["version"], tuple(py["internal"]), py["gauss"]))
         self.method.load_state_dict(state["method"])
-
-    def named_tensors(self) -> dict[str, Tensor]:
-        """Every learned and target tensor by a stable name, for comparing two agents."""
-        tensors = {f"actor.{k}": v for k, v in self.actor.state_dict().items()}
-        for t in range(self.num_tasks):
-            tensors |= {f"critic{t}.{k}": v for k, v in self.critics[t].state_dict().items()}
-            target = self.critic_targets[t].state_dict()
-            tensors |= {f"critic_target{t}.{k}": v for k, v in target.items()}
-            tensors[f"log_alpha{t}"] = self.log_alpha[t]
-        return tensors
+        self._past = None
 
 
 def _adam(params: Any, lr: float) -> torch.optim.Adam:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -46,8 +47,6 @@ class SACConfig:
     """Updates begin once the task's buffer holds this many transitions."""
     updates_per_step: int = 1
     """Gradient updates per environment step once learning has started."""
-    steps_per_task: int = 80_000
-    """Environment steps spent on each task."""
     buffer_capacity: int = 100_000
     """Replay capacity of each task's own buffer."""
     log_std_min: float = -20.0
@@ -68,26 +67,25 @@ class SACConfig:
             ("actor_hidden", _positive_ints(self.actor_hidden), "a tuple of positive ints"),
             ("trunk_out", _positive_int(self.trunk_out), "a positive int"),
             ("critic_hidden", _positive_ints(self.critic_hidden), "a tuple of positive ints"),
-            ("actor_lr", _positive(self.actor_lr), "a positive number"),
-            ("critic_lr", _positive(self.critic_lr), "a positive number"),
-            ("alpha_lr", _positive(self.alpha_lr), "a positive number"),
+            ("actor_lr", _positive(self.actor_lr), "a finite positive number"),
+            ("critic_lr", _positive(self.critic_lr), "a finite positive number"),
+            ("alpha_lr", _positive(self.alpha_lr), "a finite positive number"),
             ("gamma", _number(self.gamma) and 0.0 <= self.gamma <= 1.0, "in [0, 1]"),
             ("tau", _number(self.tau) and 0.0 < self.tau <= 1.0, "in (0, 1]"),
             ("batch_size", _positive_int(self.batch_size), "a positive int"),
-            ("alpha", _positive(self.alpha), "a positive number"),
+            ("alpha", _positive(self.alpha), "a finite positive number"),
             ("alpha_mode", self.alpha_mode in ALPHA_MODES, f"one of {ALPHA_MODES}"),
             ("random_steps", _non_negative_int(self.random_steps), "an int >= 0"),
             ("learning_starts", _non_negative_int(self.learning_starts), "an int >= 0"),
             ("updates_per_step", _positive_int(self.updates_per_step), "a positive int"),
-            ("steps_per_task", _positive_int(self.steps_per_task), "a positive int"),
             ("buffer_capacity", _positive_int(self.buffer_capacity), "a positive int"),
-            ("log_std_min", _number(self.log_std_min), "a number"),
+            ("log_std_min", _number(self.log_std_min), "a finite number"),
             (
                 "log_std_max",
                 _number(self.log_std_max)
                 and _number(self.log_std_min)
                 and self.log_std_max > self.log_std_min,
-                "a number greater than log_std_min",
+                "a finite number greater than log_std_min",
             ),
             ("device", _device(self.device), '"cpu", "cuda" or "cuda:N"'),
             ("precision", self.precision in PRECISIONS, f"one of {PRECISIONS}"),
@@ -116,7 +114,9 @@ class SACConfig:
 
 
 def _number(value: object) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
+    """A finite int or float; a bool is not a number, and NaN or inf would only fail later."""
+    return (isinstance(value, int | float) and not isinstance(value, bool)
+            and math.isfinite(value))
 
 
 def _positive(value: object) -> bool:

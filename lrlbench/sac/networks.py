@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -104,6 +105,25 @@ class Actor(nn.Module):
         mean, log_std = self.heads[task](features).float().chunk(2, dim=-1)
         return mean, log_std.clamp(self.spec.log_std_min, self.spec.log_std_max)
 
+    def stacked_features(self, obs: Tensor, tasks: Sequence[int]) -> Tensor:
+        """``features`` of K tasks at once: row block k of ``obs`` (K, m, obs) as task
+        ``tasks[k]`` sees it, (K, m, trunk_out). One trunk pass for all rows when the features
+        do not depend on the task; an actor whose ``features`` does and that wants one batched
+        pass (CLOS) overrides this too, else it falls back to one pass per task."""
+        if type(self).features is Actor.features:
+            k, m, _ = obs.shape
+            return self.trunk(obs.view(k * m, -1)).view(k, m, -1)
+        return torch.stack([self.features(o, t) for o, t in zip(obs, tasks, strict=True)])
+
+    def stacked_head(self, features: Tensor, tasks: Sequence[int]) -> tuple[Tensor, Tensor]:
+        """``head`` of K tasks in one batched matmul: block k of ``features`` (K, m, F)
+        through head ``tasks[k]``; mean and clamped log-std (K, m, act), in fp32."""
+        heads = [self.heads[t] for t in tasks]
+        weight = torch.stack([h.weight for h in heads]).transpose(1, 2)
+        bias = torch.stack([h.bias for h in heads]).unsqueeze(1)
+        mean, log_std = torch.baddbmm(bias, features, weight).float().chunk(2, dim=-1)
+        return mean, log_std.clamp(self.spec.log_std_min, self.spec.log_std_max)
+
     def sample(self, obs: Tensor, task: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
         """A reparameterised action in [-1, 1] and its log-probability, noise from ``generator``."""
         mean, log_std = self.head(self.features(obs, task), task)
@@ -172,11 +192,40 @@ class TwinQ(nn.Module):
         ``detach_params`` evaluates with detached weights: the actor loss then builds a graph
         only through the action, never through the critic's parameters.
         """
-        params = list(zip(self.weights, self.biases, strict=True))
+        weights, biases = list(self.weights), list(self.biases)
         if detach_params:
-            params = [(w.detach(), b.detach()) for w, b in params]
+            weights, biases = [w.detach() for w in weights], [b.detach() for b in biases]
         x = torch.cat((obs, action), dim=-1).expand(2, -1, -1)
-        for w, b in params[:-1]:
-            x = torch.relu(torch.baddbmm(b, x, w))
-        w, b = params[-1]
-        return _TwinReadout.apply(x, w, b)
+        return twin_mlp(x, weights, biases)
+
+
+def twin_mlp(x: Tensor, weights: Sequence[Tensor], biases: Sequence[Tensor]) -> Tensor:
+    """S stacked Q networks on stacked inputs x (S, B, in) -> (S, B): ReLU hidden layers, one
+    batched matmul each, and the fp32 readout; ``weights[i]`` is (S, fan_in, fan_out)."""
+    for w, b in zip(weights[:-1], biases[:-1], strict=True):
+        x = torch.relu(torch.baddbmm(b, x, w))
+    return _TwinReadout.apply(x, weights[-1], biases[-1])
+
+
+class StackedTwinQ:
+    """K tasks' twin critics as one frozen batched network (detached copies of the weights).
+
+    Layer i is one (2K, fan_in, fan_out) tensor, task-major like ``TwinQ`` stacks its twins,
+    so evaluating every past task's critic costs one batched matmul per layer. A snapshot:
+    rebuild it after any of the K critics trains.
+    """
+
+    def __init__(self, critics: Sequence[TwinQ]) -> None:
+        self.weights = [torch.stack([c.weights[i].detach() for c in critics]).flatten(0, 1)
+                        for i in range(len(critics[0].weights))]
+        self.biases = [torch.stack([c.biases[i].detach() for c in critics]).flatten(0, 1)
+                       for i in range(len(critics[0].biases))]
+
+    def min_q(self, obs: Tensor, action: Tensor) -> Tensor:
+        """min(Q1, Q2) of each task's own critic, (K, m), for obs (K, m, obs) and action
+        (K, m, act)."""
+        k, m, _ = obs.shape
+        x = torch.cat((obs, action), dim=-1)
+        x = x.unsqueeze(1).expand(-1, 2, -1, -1).reshape(2 * k, m, -1)
+        q = twin_mlp(x, self.weights, self.biases).view(k, 2, m)
+        return torch.minimum(q[:, 0], q[:, 1])

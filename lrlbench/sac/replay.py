@@ -80,39 +80,6 @@ class ReplayBuffer:
         self.size = min(self.size + 1, self.capacity)
         self.num_added += 1
 
-    def add_batch(
-        self,
-        obs: np.ndarray | Tensor,
-        action: np.ndarray | Tensor,
-        reward: np.ndarray | Tensor,
-        next_obs: np.ndarray | Tensor,
-        terminated: np.ndarray | Tensor,
-    ) -> None:
-        """Write n transitions (leading dimension n) with the same ring semantics as ``add``."""
-        rows = torch.cat(
-            [
-                torch.as_tensor(obs, dtype=torch.float32).reshape(-1, self.obs_dim),
-                torch.as_tensor(action, dtype=torch.float32).reshape(-1, self.act_dim),
-                torch.as_tensor(next_obs, dtype=torch.float32).reshape(-1, self.obs_dim),
-                torch.as_tensor(reward, dtype=torch.float32).reshape(-1, 1),
-                torch.as_tensor(terminated, dtype=torch.float32).reshape(-1, 1),
-            ],
-            dim=1,
-        ).to(self.device)
-        n = rows.shape[0]
-        if n > self.capacity:  # only the newest `capacity` rows would survive anyway
-            self.pos = (self.pos + n - self.capacity) % self.capacity
-            self.size = self.capacity
-            self.num_added += n - self.capacity
-            rows = rows[-self.capacity :]
-            n = self.capacity
-        first = min(n, self.capacity - self.pos)
-        self.data[self.pos : self.pos + first] = rows[:first]
-        self.data[: n - first] = rows[first:]
-        self.pos = (self.pos + n) % self.capacity
-        self.size = min(self.size + n, self.capacity)
-        self.num_added += n
-
     def sample(self, batch_size: int, generator: torch.Generator) -> Batch:
         """Uniform sample (with replacement) of filled slots, drawn from ``generator``."""
         if self.size == 0:

@@ -81,6 +81,7 @@ if __name__ == "__main__":
     with tempfile.TemporaryDirectory() as tmp:
         numbers = make(Path(tmp))
     numbers["made_by"] = {"commit": commit, "machine": platform.machine(), "cpu": cpu_model(),
-                          "run": " ".join(["lrlbench", *RUN]), "train": " ".join(["lrlbench", *TRAIN])}
+                          "run": " ".join(["lrlbench", *RUN]),
+                          "train": " ".join(["lrlbench", *TRAIN])}
     (HERE / "reference_smoke.json").write_text(json.dumps(numbers, indent=0) + "\n")
     print(f"wrote {HERE / 'reference_smoke.json'} from {commit}")

@@ -1,0 +1,127 @@
+"""The protocol: what decides a job's numbers, how it is stored, and how it is checked on the
+way in (`run`) and on the way back (`resume`)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+from conftest import SUITE
+
+from lrlbench.runner.experiment import (
+    ExperimentError,
+    Protocol,
+    build_protocol,
+    load_presets,
+    parse_sets,
+)
+
+ROOT = Path(__file__).parent.parent
+# The smoke protocol's hash before steps_per_task moved from SACConfig to Protocol (commit
+# bc4e9b5): experiments made then keep their name and resume without --force.
+SMOKE_HASH_BEFORE_THE_ENGINE_REFACTOR = (
+    "7a60f8523c1d59bff34bf4dd899fa72b73d5164bdc5343032ba8e135784b333b")
+
+
+def smoke(sets: dict | None = None, steps: int | None = None) -> Protocol:
+    return build_protocol(SUITE, load_presets()["smoke"], sets or {}, steps)
+
+
+def test_the_protocol_owns_the_steps_and_hands_the_engine_its_schedule() -> None:
+    protocol = smoke(steps=400)
+    schedule = protocol.schedule()
+    assert protocol.steps_per_task == schedule.steps_per_task == 400
+    assert (schedule.eval_every, schedule.checkpoint_every, schedule.n_eval_episodes) == (
+        protocol.eval_every, protocol.checkpoint_every, protocol.n_eval_episodes)
+    assert schedule.episode_steps == SUITE.timing.episode_steps
+    assert not hasattr(protocol.sac, "steps_per_task")
+
+
+def test_the_stored_protocol_round_trips_and_keeps_its_hash() -> None:
+    protocol = smoke({"ewc": {"reg_coef": 5.0}})
+    again = Protocol.from_dict(protocol.to_dict(), SUITE)
+    assert again == protocol and again.config_hash() == protocol.config_hash()
+    assert smoke().config_hash() == SMOKE_HASH_BEFORE_THE_ENGINE_REFACTOR
+
+
+def test_a_stored_protocol_with_an_option_this_version_rejects_is_refused_on_resume() -> None:
+    stored = smoke().to_dict()
+    stored["method_options"] = {"ewc": {"lam": 1e4}}
+    with pytest.raises(ExperimentError, match=r"ewc.*no option 'lam'; valid: .*reg_coef"):
+        Protocol.from_dict(stored, SUITE)
+    stored = smoke().to_dict()
+    stored["sac"]["batch_size"] = 0
+    with pytest.raises(ExperimentError, match=r"batch_size = 0 is invalid"):
+        Protocol.from_dict(stored, SUITE)
+
+
+def test_every_set_example_the_documentation_gives_is_a_valid_option() -> None:
+    """README, docs and the error hint for a malformed --set suggest options that exist."""
+    texts = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    examples = {m for path in texts
+                for m in re.findall(r"--set ([a-z0-9_]+\.[a-z_]+=[^\s`'\"]+)", path.read_text())}
+    with pytest.raises(ExperimentError) as hint:
+        parse_sets(["oops"])
+    suggested = set(re.findall(r"([a-z0-9_]+\.[a-z_]+=\S+?)(?= or |$)", str(hint.value)))
+    assert len(suggested) == 2 and len(examples) >= 2, (suggested, examples)
+    examples |= suggested
+    from lrlbench.methods.registry import available
+
+    for example in sorted(examples):
+        section = example.partition(".")[0]
+        if section not in {"sac", *available()}:
+            continue  # runner keys have their own tests; docs may sketch a method of your own
+        smoke(parse_sets([example]))
+
+
+@pytest.mark.parametrize("key", ["steps_per_task", "eval_every", "n_eval_episodes",
+                                 "checkpoint_every"])
+@pytest.mark.parametrize("value", [0, -40, True, 1.5])
+def test_runner_values_are_positive_integers(key: str, value: object) -> None:
+    with pytest.raises(ExperimentError, match=f"{key} must be a positive integer"):
+        smoke({"runner": {key: value}})
+
+
+def test_orders_that_coincide_on_the_chosen_tasks_run_once() -> None:
+    from lrlbench.runner.experiment import resolve_orders
+
+    two = resolve_orders(SUITE, ["T0", "T3"], 3, None)
+    assert two == {"forward": ("T0", "T3"), "reverse": ("T3", "T0")}  # shuffled = forward here
+    assert len(resolve_orders(SUITE, list(SUITE.tasks), 3, None)) == 3
+
+
+def test_jobs_that_cannot_fit_this_machine_are_refused_before_they_start() -> None:
+    from lrlbench.runner.experiment import check_resources
+
+    paper_like = smoke({"sac": {"buffer_capacity": 100_000}}, steps=80_000)
+    check_resources(paper_like, n_tasks=10, workers=1)  # ~1 GB: fits
+    huge = smoke({"sac": {"buffer_capacity": 1_000_000_000}})
+    with pytest.raises(ExperimentError, match=r"buffer_capacity = 1000000000 makes one task's "
+                                              r"replay buffer 197\.4 GiB"):
+        check_resources(huge, n_tasks=2, workers=1)
+    with pytest.raises(ExperimentError, match=r"1000 worker\(s\) would need about .* fewer "
+                                              r"--workers"):
+        check_resources(paper_like, n_tasks=10, workers=1000)
+
+
+def test_a_cuda_device_this_machine_lacks_is_refused() -> None:
+    import torch
+
+    from lrlbench.runner.experiment import check_resources
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    with pytest.raises(ExperimentError, match=r"sac.device = 'cuda', but this machine has 0 "
+                                              r"CUDA device\(s\)"):
+        check_resources(smoke({"sac": {"device": "cuda"}}), n_tasks=2, workers=1)
+
+
+@pytest.mark.parametrize(("key", "value", "message"), [
+    ("actor_lr", "inf", r"actor_lr = inf is invalid; it must be a finite positive number"),
+    ("alpha", "nan", r"alpha = nan is invalid"),
+    ("batch_size", "true", r"batch_size = True is invalid; it must be a positive int"),
+])
+def test_non_finite_or_mistyped_sac_values_are_one_line_errors(key, value, message) -> None:
+    with pytest.raises(ExperimentError, match=message):
+        smoke(parse_sets([f"sac.{key}={value}"]))
