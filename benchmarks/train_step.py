@@ -17,16 +17,16 @@ import torch
 
 def ours(task: str, steps: int, warmup: int) -> float:
     from lrlbench.envs import load_flat
-    from lrlbench.runner.loop import train_task
+    from lrlbench.runner.loop import train_tasks
     from lrlbench.sac.agent import SACAgent
     from lrlbench.sac.config import SACConfig
 
     config = SACConfig(random_steps=warmup, learning_starts=warmup)
     env = load_flat(task, seed=0)
     agent = SACAgent(env.observation_dim, env.action_dim, 1, config, seed=0)
-    train_task(agent, env, 0, 2 * warmup)  # fill the buffer, warm the update path
+    train_tasks(agent, [env], [0], 2 * warmup)  # fill the buffer, warm the update path
     t0 = time.perf_counter()
-    train_task(agent, env, 0, 2 * warmup + steps, start_step=2 * warmup)
+    train_tasks(agent, [env], [0], 2 * warmup + steps, start_step=2 * warmup)
     return (time.perf_counter() - t0) / steps
 
 

@@ -67,7 +67,8 @@ def run_lifelong(method: Method, *, order: tuple[str, ...] = ("T0", "T3"),
                         n_eval_episodes=n_eval_episodes, checkpoint_every=checkpoint_every,
                         episode_steps=suite.timing.episode_steps)
     sink = MemorySink()
-    LifelongRun(agent, task_envs(order, suite, seed), schedule, sink).run(checkpoint)
+    LifelongRun(agent, task_envs(order, suite, seed), schedule, sink,
+                joint=method.layout == "joint").run(checkpoint)
     return LifelongResult(agent, sink)
 
 

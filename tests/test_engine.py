@@ -29,13 +29,17 @@ def test_a_run_stores_initial_periodic_and_final_evaluations(method_run) -> None
     name, run = method_run
     kinds = [r.kind for r in run.sink.evaluations]
     k = 2
-    periodic = (SEQUENCE_STEPS - 1) // EVERY * k * k if get(name).cls.trains else 0
-    assert kinds.count("initial") == k and kinds.count("final") == k * k
-    assert kinds.count("periodic") == periodic
-    assert run.p.shape == (k, k) and np.isfinite(run.p).all()
-    # Checkpoints: every EVERY steps within a task, and after each task.
-    mid = (SEQUENCE_STEPS - 1) // EVERY * k if get(name).cls.trains else 0
-    assert len(run.sink.checkpoints) == mid + k
+    # Phases: one per task, or (the multi-task baseline) one of all tasks for k times the steps.
+    phases, steps = (1, k * SEQUENCE_STEPS) if get(name).cls.layout == "joint" else (
+        k, SEQUENCE_STEPS)
+    trains = get(name).cls.trains
+    assert kinds.count("initial") == k and kinds.count("final") == phases * k
+    assert kinds.count("periodic") == ((steps - 1) // EVERY * phases * k if trains else 0)
+    assert run.p.shape == (phases, k) and np.isfinite(run.p).all()
+    # Checkpoints: every EVERY steps within a phase, and after each phase.
+    mid = (steps - 1) // EVERY * phases if trains else 0
+    assert len(run.sink.checkpoints) == mid + phases
+    assert run.agent.env_steps == (phases * steps if trains else 0)
 
 
 def test_resume_from_a_mid_task_checkpoint_is_bit_identical(method_run) -> None:
@@ -45,7 +49,9 @@ def test_resume_from_a_mid_task_checkpoint_is_bit_identical(method_run) -> None:
     if not get(name).cls.trains:
         pytest.skip(f"{name} does not train: it takes no mid-task checkpoint")
     states = [run.sink.checkpoint(n) for n in range(len(run.sink.checkpoints))]
-    n, state = next((n, s) for n, s in enumerate(states) if s["task_index"] == 1 and s["step"])
+    phase = 0 if get(name).cls.layout == "joint" else 1  # the second task, or mid-joint
+    n, state = next((n, s) for n, s in enumerate(states)
+                    if s["task_index"] == phase and s["step"] > EVERY)
     resumed = run_lifelong(get(name).build(), eval_every=EVERY, checkpoint_every=EVERY,
                            checkpoint=state)
     later = [r for r in run.sink.evaluations if r.global_step > state["agent"]["env_steps"]]
@@ -111,3 +117,13 @@ def test_a_stop_mid_episode_takes_effect_within_the_grace_and_resumes_from_the_l
     with pytest.raises(Interrupted, match="stopped mid-episode"):
         LifelongRun(agent, task_envs(("T0", "T3"), SUITE, 0), schedule, sink, stop).run()
     assert agent.env_steps < 3 * EPISODE and not sink.checkpoints
+
+
+def test_the_multitask_baseline_trains_every_task_in_turn_for_its_share_of_steps() -> None:
+    run = run_lifelong(get("multitask").build(), order=("T0", "T3", "T6"))
+    assert [len(b) for b in run.agent.buffers] == [SEQUENCE_STEPS] * 3  # an equal share each
+    episodes = [r.task_index for r in run.sink.train_log]
+    assert episodes == [0, 1, 2] * (len(episodes) // 3)  # whole episodes, taken in turn
+    finals = [(r.trained_task_index, r.eval_task_index) for r in run.sink.evaluations
+              if r.kind == "final"]
+    assert finals == [(0, 0), (0, 1), (0, 2)]  # one row: the p matrix of a joint job

@@ -125,3 +125,17 @@ def test_a_cuda_device_this_machine_lacks_is_refused() -> None:
 def test_non_finite_or_mistyped_sac_values_are_one_line_errors(key, value, message) -> None:
     with pytest.raises(ExperimentError, match=message):
         smoke(parse_sets([f"sac.{key}={value}"]))
+
+
+def test_each_method_layout_gets_its_own_jobs() -> None:
+    from lrlbench.runner.experiment import Grid
+
+    orders = {"forward": ("T0", "T3"), "reverse": ("T3", "T0")}
+    jobs = Grid(["sac", "multitask", "reference"], orders, [0, 1]).jobs()
+    by_method: dict[str, list] = {}
+    for job in jobs:
+        by_method.setdefault(job.method, []).append((job.order_id, job.order, job.seed))
+    assert len(by_method["sac"]) == 4  # every (order, seed)
+    assert by_method["multitask"] == [("forward", ("T0", "T3"), 0), ("forward", ("T0", "T3"), 1)]
+    assert by_method["reference"] == [("T0", ("T0",), 0), ("T0", ("T0",), 1),
+                                      ("T3", ("T3",), 0), ("T3", ("T3",), 1)]

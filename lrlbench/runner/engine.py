@@ -27,7 +27,7 @@ import torch
 
 from lrlbench.db import EvalRow, TrainRow
 from lrlbench.envs import FlatEnv, Suite, load_flat
-from lrlbench.runner.loop import TaskProgress, evaluate_task, train_task
+from lrlbench.runner.loop import TaskProgress, evaluate_task, train_tasks
 from lrlbench.sac.agent import SACAgent
 
 TRAIN_SEED_OFFSET, EVAL_SEED_OFFSET = 0, 500
@@ -107,10 +107,12 @@ class MemorySink:
         return torch.load(io.BytesIO(self.checkpoints[n]), weights_only=True)
 
     def p_matrix(self) -> np.ndarray:
-        """p[i, j]: the final return on task j after training task i (NaN where missing)."""
+        """p[i, j]: the final return on task j after training phase i (task i of a lifelong
+        run; a joint job has one row), NaN where missing."""
         finals = [r for r in self.evaluations if r.kind == "final"]
-        k = 1 + max(r.trained_task_index for r in finals)
-        p = np.full((k, k), np.nan)
+        shape = (1 + max(r.trained_task_index for r in finals),
+                 1 + max(r.eval_task_index for r in finals))
+        p = np.full(shape, np.nan)
         for r in finals:
             p[r.trained_task_index, r.eval_task_index] = r.mean_return
         return p
@@ -133,8 +135,14 @@ class LifelongRun:
     """One agent trained on `tasks` in order, with `schedule`, reporting to `sink`."""
 
     def __init__(self, agent: SACAgent, tasks: Sequence[TaskEnv], schedule: Schedule,
-                 sink: Sink, stop: threading.Event | None = None) -> None:
+                 sink: Sink, stop: threading.Event | None = None, *, joint: bool = False
+                 ) -> None:
         self.agent, self.tasks, self.schedule, self.sink = agent, list(tasks), schedule, sink
+        # Phases: the tasks trained together. A lifelong run has one phase per task; a joint
+        # (multi-task) job one phase of all K tasks for K * steps_per_task steps, whose final
+        # evaluation is the single row of its p matrix.
+        k = len(self.tasks)
+        self.phases = [list(range(k))] if joint else [[i] for i in range(k)]
         self.stop = stop if stop is not None else threading.Event()
         self._log: list[TrainRow] = []
         self._stop_seen: float | None = None
@@ -147,23 +155,24 @@ class LifelongRun:
             task_index, start_step = self._restore(checkpoint)
         if task_index == 0 and start_step == 0:
             self.evaluate_all("initial", -1)
-        k = len(self.tasks)
-        for i in range(task_index, k):
+        s = self.schedule
+        every = math.gcd(s.eval_every or s.episode_steps, s.episode_steps)
+        for i in range(task_index, len(self.phases)):
+            phase = self.phases[i]
             if self.agent.method.trains:
-                train_task(self.agent, self.tasks[i].train, i, self.schedule.steps_per_task,
-                           start_step=start_step if i == task_index else 0,
-                           every=math.gcd(self.schedule.eval_every or self.schedule.episode_steps,
-                                          self.schedule.episode_steps),
-                           on_every=lambda p, i=i: self._during_task(i, p), stop=self.stop)
+                train_tasks(self.agent, [self.tasks[t].train for t in phase], phase,
+                            s.steps_per_task * len(phase),
+                            start_step=start_step if i == task_index else 0, every=every,
+                            on_every=lambda p, i=i: self._during_task(i, p), stop=self.stop)
             self._flush_log()
             self.evaluate_all("final", i)
             self._checkpoint(i + 1, 0)
-            if self.stop.is_set() and i + 1 < k:
+            if self.stop.is_set() and i + 1 < len(self.phases):
                 raise Interrupted
 
     def evaluate_all(self, kind: str, trained: int) -> None:
         """Evaluate every task of the order with the current policy; `trained` is the index of
-        the task being (or just) trained, -1 before any training."""
+        the phase being (or just) trained (the task's, in a lifelong run), -1 before any."""
         rows = []
         for j, task in enumerate(self.tasks):
             res = evaluate_task(self.agent, task.evaluation, j, self.schedule.n_eval_episodes,
@@ -206,7 +215,7 @@ class LifelongRun:
         if losses and not all(math.isfinite(v) for v in losses.values()):
             bad = {k: v for k, v in losses.items() if not math.isfinite(v)}
             raise FloatingPointError(f"non-finite loss at task {i}, step {p.step}: {bad}")
-        self._log.append(TrainRow(global_step=self.agent.env_steps, task_index=i,
+        self._log.append(TrainRow(global_step=self.agent.env_steps, task_index=p.task,
                                   metrics={"episode_return": p.episode_return, **losses}))
 
     def _flush_log(self) -> None:

@@ -103,8 +103,22 @@ class Grid:
     seeds: list[int] = field(default_factory=lambda: [0])
 
     def jobs(self) -> list[JobSpec]:
-        return [JobSpec(m, oid, order, s) for m in self.methods
-                for oid, order in self.orders.items() for s in self.seeds]
+        """Each method's jobs by its layout: a lifelong method one job per (order, seed); the
+        multi-task baseline one per seed on the first order (the order of its tasks changes
+        nothing but head numbering); the reference runs one per (task, seed), each task once."""
+        jobs = []
+        for m in self.methods:
+            layout = registry.get(m).cls.layout
+            if layout == "joint":
+                orders = dict([next(iter(self.orders.items()))])
+            elif layout == "single-task":
+                tasks = dict.fromkeys(t for order in self.orders.values() for t in order)
+                orders = {t: (t,) for t in tasks}
+            else:
+                orders = self.orders
+            jobs += [JobSpec(m, oid, order, s) for oid, order in orders.items()
+                     for s in self.seeds]
+        return jobs
 
 
 def suite_hash(suite: Suite) -> str:

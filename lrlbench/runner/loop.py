@@ -1,13 +1,13 @@
 """The training loop for one task: act, step, store, update, and evaluate periodically.
 
-The lifelong runner calls `train_task` once per task of an order; `lrlbench train` calls it once.
+The lifelong engine calls `train_tasks` once per phase: a task of an order, or all tasks at once.
 Evaluation uses its own environment instance so it never disturbs the training episode.
 """
 
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,18 +62,21 @@ def evaluate_task(agent: SACAgent, env: FlatEnv, task: int, n_episodes: int,
 
 @dataclass
 class TaskProgress:
-    """Where a task's training stands; passed to the callbacks."""
+    """Where a phase of training stands; passed to the callbacks."""
 
     step: int
+    """Steps taken in this phase (a task of a sequence, or all tasks of a joint job)."""
     steps: int
+    task: int = 0
+    """The task of the current (or just ended) episode."""
     episode_return: float | None = None
     losses: dict[str, float] | None = None
 
 
-def train_task(
+def train_tasks(
     agent: SACAgent,
-    env: FlatEnv,
-    task: int,
+    envs: Sequence[FlatEnv],
+    tasks: Sequence[int],
     steps: int,
     *,
     start_step: int = 0,
@@ -82,22 +85,31 @@ def train_task(
     on_every: Callable[[TaskProgress], None] | None = None,
     stop: threading.Event | None = None,
 ) -> None:
-    """Train `agent` on `task` from `start_step` to `steps` environment steps.
+    """Train `agent` from `start_step` to `steps` environment steps, whole episodes taken in
+    turn from `tasks` (one task: a task of a sequence; several: a multi-task job), each task
+    on its own environment, buffer and critic.
 
     `on_every` runs after every `every`-th step (evaluation, checkpoints) and, once `stop` is
     set, after every step (so a stop is handled within one step); `on_step` after each step
     that ended an episode or every 100 steps (progress display). An episode's reset happens
     lazily at the next step, so a checkpoint taken at an episode boundary (a multiple of the
-    episode length) resumes exactly, environment RNG included.
+    episode length) resumes exactly, environment RNG included; which task an episode belongs
+    to follows from the step alone.
     """
     updates_per_step = agent.config.updates_per_step
+    episode = envs[0].episode_steps
     obs: np.ndarray | None = None
     episode_return = 0.0
-    progress = TaskProgress(step=start_step, steps=steps)
+    progress = TaskProgress(step=start_step, steps=steps, task=tasks[0])
     if start_step == 0:
-        agent.begin_task(task)
+        for task in tasks:
+            agent.begin_task(task)
+    task, env = tasks[0], envs[0]
     for step in range(start_step, steps):
         if obs is None:
+            k = step // episode % len(tasks)
+            task, env = tasks[k], envs[k]
+            progress.task = task
             obs = env.reset()
         action = agent.explore(obs, task)
         next_obs, reward, done, _ = env.step(action)
@@ -115,4 +127,5 @@ def train_task(
         if on_every is not None and ((every and progress.step % every == 0)
                                      or (stop is not None and stop.is_set())):
             on_every(progress)
-    agent.end_task(task)
+    for task in tasks:
+        agent.end_task(task)

@@ -155,7 +155,8 @@ def run_job(store: Store, url: str, job: ClaimedJob, protocol: Protocol, checkpo
     beat.start()
     sink = DatabaseSink(store, job, identity, checkpoint_path(checkpoint_dir, job), progress)
     try:
-        LifelongRun(agent, tasks, protocol.schedule(), sink, stop_requested).run(state)
+        LifelongRun(agent, tasks, protocol.schedule(), sink, stop_requested,
+                    joint=agent.method.layout == "joint").run(state)
         sink.finish(agent.env_steps, protocol.lease_seconds)
     finally:
         stop_heartbeat.set()

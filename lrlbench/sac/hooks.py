@@ -64,6 +64,10 @@ class Method:
     """Registry name, set by ``@register``."""
     trains: ClassVar[bool] = True
     """False for references that are only evaluated (the random agent)."""
+    layout: ClassVar[str] = "sequence"
+    """How a job of this method trains its order: "sequence" (task after task, the lifelong
+    setting), "joint" (all tasks at once: the multi-task upper bound) or "single-task" (one
+    job per task of the order: the reference runs)."""
 
     def __init__(self, config: Any = None) -> None:
         self.config = config
