@@ -21,7 +21,8 @@ from lrlbench.sac.config import SACConfig
 
 OBS, ACT, TASKS, CURRENT = 21, 9, 10, 5
 TARGETS = {"sac": 1.0, "oracle": 1.2, "l2": 1.2, "ewc": 1.2, "agem": 1.6, "er": 1.6,
-           "clos": 1.6, "apd": 2.0, "gem": 1 + 0.7 * CURRENT}
+           "clos": 1.6, "apd": 2.0, "gem": 1 + 0.7 * CURRENT, "mas": 1.2, "packnet": 1.3,
+           "clonex": 1.6}
 
 
 def prepared_agent(name: str, transitions: int, config: SACConfig) -> SACAgent:

@@ -1,5 +1,7 @@
-"""Time `lrlbench report` at the paper's scale: Table 1 and every figure from a database of
-100 finished jobs (10 methods × 3 orders × 3–4 seeds, K = 10).
+"""Time `lrlbench report` at the paper's scale: every table and figure from a database of
+100 finished jobs (10 methods × 3 orders × 3–4 seeds, K = 10) and 30 reference runs (10 tasks ×
+3 seeds, one task each), so Table 1 computes Continual World's FT and P_best from every
+periodic evaluation.
 
 Each job holds what a worker writes with the paper preset: 10 initial, 10 × 10 final and
 160 periodic evaluation points (16 per task) × 10 tasks = 1,600 periodic rows, so 1,710
@@ -56,6 +58,15 @@ def build(path: Path) -> tuple[str, int]:
                 assert store.write_evaluations(job.id, job.attempt, batch)
                 assert store.finish_job(job.id, job.attempt)
                 rows += len(batch)
+    for task in ORDERS["forward"]:
+        for seed in range(3):
+            store.add_jobs(exp, [JobSpec("reference", task, (task,), seed)])
+            job = store.claim_job(exp, "bench", 600.0)
+            assert job is not None
+            batch = _job_rows([task], rng)
+            assert store.write_evaluations(job.id, job.attempt, batch)
+            assert store.finish_job(job.id, job.attempt)
+            rows += len(batch)
     store.close()
     return url, rows
 
@@ -84,7 +95,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         url, rows = build(Path(tmp) / "runs.sqlite")
-        print(f"database: 100 jobs, {rows:,} evaluation rows, built in "
+        print(f"database: 100 jobs and 30 reference runs, {rows:,} evaluation rows, built in "
               f"{time.perf_counter() - t0:.1f} s")
 
         t0 = time.perf_counter()
@@ -102,6 +113,11 @@ def main() -> None:
             "table (rich)": dict(table=True, out=out / "table.txt"),
             "table (csv)": dict(table=True, fmt="csv", out=out / "table.csv"),
             "table (latex)": dict(table=True, fmt="latex", out=out / "table.tex"),
+            "table vs paper": dict(table=True, against="paper", out=out / "paper.txt"),
+            "table vs db": dict(table=True, against=url, fmt="csv", out=out / "vs.csv"),
+            "learning": dict(learning=True, out=out / "learning.txt"),
+            "forgetting": dict(forgetting=True, fmt="md", out=out / "forgetting.md"),
+            "fig learning": dict(fig="learning", out=out / "learning.png"),
             "fig 2": dict(fig="2", out=out / "fig2.png"),
             "fig 3": dict(fig="3", out=out / "fig3.png"),
             "fig 4": dict(fig="4", out=out / "fig4.png"),

@@ -4,25 +4,31 @@ Conventions. `p` has shape (..., K, K): p[i, j] is the mean evaluation return on
 position j of the run's order after training position i (0-based), so the last row, p[K−1], is
 the end of training. Leading dimensions are runs; every per-run function maps (..., K, K) to
 (...), so a stack of runs is scored in one call. `initial` (..., K) holds b_j, the return
-before any training (the "initial" evaluations), FWT's random-initialisation baseline.
+before any training (the "initial" evaluations). Formulas: docs/metrics.md.
 
-- P = mean_j p[K−1, j], the metric of Yang et al.'s Table 1. It is also Lopez-Paz & Ranzato's
-  ACC (average accuracy) computed on returns, so ACC is not computed separately.
+- P_final = mean_j p[K−1, j] (Yang et al.'s Table 1; Lopez-Paz & Ranzato's ACC on returns).
+- P_best = the highest mean over all K tasks at any one evaluation point: a post-hoc choice
+  of checkpoint, as the paper's authors made; never a held-out one.
 - BWT = 1/(K−1) Σ_{j<K−1} (p[K−1, j] − p[j, j]): negative when training later tasks hurt.
-- FWT = 1/(K−1) Σ_{j≥1} (p[j−1, j] − b_j): what training tasks 0..j−1 gave task j for free.
-- Forgetting F_j = p[j, j] − p[K−1, j] for j < K−1 (Continual World, on returns) and its mean;
-  on returns, mean forgetting is exactly −BWT, both are reported because both are cited.
+- Zero-shot FWT = 1/(K−1) Σ_{j≥1} (p[j−1, j] − b_j): what tasks 0..j−1 gave task j before its
+  own training, against the untrained policy (Lopez-Paz & Ranzato's FWT).
+- Continual World's FT_i = (AUC_i − AUC_i^ref)/(1 − AUC_i^ref), on normalised curves.
+- Forgetting F_j = p[j, j] − p[K−1, j] for j < K−1; its mean over the K−1 earlier tasks
+  (default, = −BWT on returns) or over all K with the last counting 0 (Continual World).
 - Final success = mean_j success[K−1, j] (success rates in [0, 1]).
 
 With K = 1 there is no earlier or later task: BWT, FWT and forgetting are NaN (not 0, which
 would read as "measured: no transfer").
 
-Across runs: mean, sample std (ddof = 1; NaN for a single run), and the interquartile mean with
-a stratified-bootstrap confidence interval as in rliable (Agarwal et al., NeurIPS 2021).
+Across runs: mean, sample std (ddof = 1; NaN for a single run), and the interquartile mean,
+performance profiles, probability of improvement and optimality gap with stratified-bootstrap
+confidence intervals as in rliable (Agarwal et al., NeurIPS 2021), implemented here because
+rliable 1.2.0 does not import with this project's pandas (its arch < 8 dependency fails).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,8 +58,9 @@ def backward_transfer(p: np.ndarray) -> np.ndarray:
     return (p[..., -1, :-1] - diagonal).mean(axis=-1)
 
 
-def forward_transfer(p: np.ndarray, initial: np.ndarray) -> np.ndarray:
-    """FWT: (..., K, K) and b (..., K) → (...); NaN for K = 1."""
+def zero_shot_transfer(p: np.ndarray, initial: np.ndarray) -> np.ndarray:
+    """Zero-shot FWT against the untrained policy: (..., K, K), b (..., K) → (...); NaN for
+    K = 1. Not Continual World's FT, which compares training curves (`cw_forward_transfer`)."""
     k = _check_square(p)
     if initial.shape != p.shape[:-1]:
         raise ValueError(f"initial must have shape {p.shape[:-1]}, got {initial.shape}")
@@ -69,12 +76,26 @@ def forgetting(p: np.ndarray) -> np.ndarray:
     return np.diagonal(p, axis1=-2, axis2=-1)[..., :-1] - p[..., -1, :-1]
 
 
-def mean_forgetting(p: np.ndarray) -> np.ndarray:
-    """Mean of F_j over j < K−1: (..., K, K) → (...); NaN for K = 1."""
+FORGETTING_OVER = ("earlier", "all")  # mean over the K−1 earlier tasks, or over all K (CW)
+
+
+def mean_forgetting(p: np.ndarray, over: str = "earlier") -> np.ndarray:
+    """Mean forgetting: (..., K, K) → (...); NaN for K = 1. over="earlier" divides Σ F_j by
+    K−1; over="all" by K, the last task counting 0 (Continual World's convention)."""
+    if over not in FORGETTING_OVER:
+        raise ValueError(f"over must be one of {FORGETTING_OVER}, got {over!r}")
     f = forgetting(p)
     if f.shape[-1] == 0:
         return np.full(p.shape[:-2], np.nan)
-    return f.mean(axis=-1)
+    return f.sum(axis=-1) / (f.shape[-1] + (over == "all"))
+
+
+def best_performance(points: np.ndarray) -> np.ndarray:
+    """P_best (post hoc): returns at n evaluation points (..., n, K) → (...), the highest mean
+    over the K tasks among points where all K were evaluated; NaN where there is none."""
+    whole = ~np.isnan(points).any(axis=-1)
+    means = np.where(whole, np.nan_to_num(points).mean(axis=-1), -np.inf).max(axis=-1)
+    return np.where(np.isfinite(means), means, np.nan)
 
 
 def final_success(success: np.ndarray) -> np.ndarray:
@@ -89,17 +110,19 @@ class RunMetrics:
 
     performance: np.ndarray
     bwt: np.ndarray
-    fwt: np.ndarray
+    fwt: np.ndarray  # zero-shot FWT against the initial evaluation
     forgetting: np.ndarray
     success: np.ndarray
 
 
-def run_metrics(p: np.ndarray, success: np.ndarray, initial: np.ndarray) -> RunMetrics:
-    """All metrics at once: p and success (..., K, K), initial (..., K)."""
+def run_metrics(p: np.ndarray, success: np.ndarray, initial: np.ndarray, *,
+                forgetting_over: str = "earlier") -> RunMetrics:
+    """All matrix metrics at once: p and success (..., K, K), initial (..., K)."""
     if success.shape != p.shape:
         raise ValueError(f"success must have p's shape {p.shape}, got {success.shape}")
-    return RunMetrics(average_performance(p), backward_transfer(p), forward_transfer(p, initial),
-                      mean_forgetting(p), final_success(success))
+    return RunMetrics(average_performance(p), backward_transfer(p),
+                      zero_shot_transfer(p, initial), mean_forgetting(p, forgetting_over),
+                      final_success(success))
 
 
 @dataclass(frozen=True)
@@ -159,3 +182,127 @@ def iqm_with_ci(scores: np.ndarray, *, reps: int = BOOTSTRAP_REPS, seed: int = 0
     tail = (1 - confidence) / 2 * 100
     low, high = np.percentile(iqm(resampled), [tail, 100 - tail])
     return point, float(low), float(high)
+
+
+# -- learning curves: the reference runs and Continual World's forward transfer -------------
+
+
+def first_crossing(steps: np.ndarray, values: np.ndarray, threshold: float) -> np.ndarray:
+    """The first step at which a curve reaches `threshold` (value ≥ threshold): steps and
+    values (..., n), sorted by step, NaN-padded → (...); NaN where it never does."""
+    reached = values >= threshold  # NaN compares False
+    first = np.where(reached.any(axis=-1), reached.argmax(axis=-1), -1)
+    picked = np.take_along_axis(steps.astype(float), np.maximum(first, 0)[..., None], -1)[..., 0]
+    return np.where(first >= 0, picked, np.nan)
+
+
+def normalise(values: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """(values − low) / (high − low), clipped to [0, 1] so a curve is a fraction of what the
+    references span (and 1 − AUC^ref ≥ 0); NaN where high ≤ low (no span to measure in)."""
+    span = np.asarray(high, float) - np.asarray(low, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.clip((values - low) / span, 0.0, 1.0)
+    return np.where(span > 0, out, np.nan)
+
+
+def normalised_auc(t: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Area under y(t) divided by the span of t (trapezoids): (..., n) → (...), so a constant
+    curve has its value as AUC. NaN-padded points are left out; NaN with fewer than 2 points."""
+    dt = np.diff(t, axis=-1)
+    area = dt * (y[..., 1:] + y[..., :-1]) / 2
+    valid = ~np.isnan(area)
+    span = np.where(valid, dt, 0.0).sum(axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(span > 0, np.where(valid, area, 0.0).sum(axis=-1) / span, np.nan)
+
+
+def cw_forward_transfer(auc: np.ndarray, auc_ref: np.ndarray) -> np.ndarray:
+    """Continual World's FT_i = (AUC_i − AUC_i^ref) / (1 − AUC_i^ref), elementwise; NaN where
+    the reference already scores 1 over the whole span (nothing left to transfer)."""
+    auc_ref = np.asarray(auc_ref, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(auc_ref < 1, (auc - auc_ref) / (1 - auc_ref), np.nan)
+
+
+# -- rliable's comparisons (on (runs, tasks) score matrices) ------------------------------
+
+
+def performance_profile(scores: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    """Run-score distribution: the fraction of (run, task) scores above each τ:
+    scores (..., runs, tasks), taus (m,) → (..., m)."""
+    flat = scores.reshape(*scores.shape[:-2], -1)
+    return (flat[..., None, :] > np.asarray(taus, float)[:, None]).mean(axis=-1)
+
+
+def optimality_gap(scores: np.ndarray, gamma: float = 1.0) -> np.ndarray:
+    """Mean shortfall from γ, max(γ − score, 0), over runs and tasks: (..., runs, tasks) → (...)."""
+    return np.maximum(gamma - scores, 0.0).mean(axis=(-2, -1))
+
+
+def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """P(X > Y): the mean over tasks of the Mann–Whitney U statistic / (n·m), a tie counting
+    ½: x (..., n, tasks), y (..., m, tasks) → (...)."""
+    a, b = x[..., :, None, :], y[..., None, :, :]
+    return ((a > b) + 0.5 * (a == b)).mean(axis=(-3, -2)).mean(axis=-1)
+
+
+def _resample(scores: np.ndarray, rng: np.random.Generator, reps: int) -> np.ndarray:
+    """(runs, tasks) → (reps, runs, tasks): runs drawn with replacement within each task."""
+    n, t = scores.shape
+    return scores[rng.integers(0, n, size=(reps, n, t)), np.arange(t)]
+
+
+def bootstrap_ci(statistic: Callable[..., np.ndarray], *scores: np.ndarray,
+                 reps: int = BOOTSTRAP_REPS, seed: int = 0, confidence: float = CONFIDENCE
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A statistic of one or more (runs, tasks) score matrices and its stratified-bootstrap
+    percentile interval: each matrix's runs resampled within each task, independently of the
+    other matrices. `statistic` takes (..., runs, tasks) arrays and maps them to (..., *out).
+    Returns (point, low, high); low and high NaN when no matrix has two runs."""
+    scores = tuple(np.asarray(s, float) for s in scores)
+    if any(s.ndim != 2 or s.size == 0 or np.isnan(s).any() for s in scores):
+        raise ValueError("expected complete (runs, tasks) score matrices")
+    point = np.asarray(statistic(*scores), float)
+    if max(s.shape[0] for s in scores) < 2:
+        return point, np.full_like(point, np.nan), np.full_like(point, np.nan)
+    rng = np.random.default_rng(seed)
+    samples = np.asarray(statistic(*(_resample(s, rng, reps) for s in scores)), float)
+    tail = (1 - confidence) / 2 * 100
+    low, high = np.percentile(samples, [tail, 100 - tail], axis=0)
+    return point, low, high
+
+
+def difference_with_ci(a: np.ndarray, b: np.ndarray, *, reps: int = BOOTSTRAP_REPS,
+                       seed: int = 0, confidence: float = CONFIDENCE
+                       ) -> tuple[float, float, float]:
+    """mean(a) − mean(b) of two independent samples (one value per run) and its bootstrap
+    percentile interval, each sample resampled on its own: (diff, low, high)."""
+    point, low, high = bootstrap_ci(lambda x, y: x.mean(axis=(-2, -1)) - y.mean(axis=(-2, -1)),
+                                    np.asarray(a, float)[:, None], np.asarray(b, float)[:, None],
+                                    reps=reps, seed=seed, confidence=confidence)
+    return float(point), float(low), float(high)
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> float:
+    """Spearman's ρ: the Pearson correlation of the ranks (ties get their mean rank); NaN for
+    fewer than two pairs or a constant ordering."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if x.shape != y.shape or x.ndim != 1:
+        raise ValueError(f"expected two equal-length vectors, got {x.shape} and {y.shape}")
+    if x.size < 2:
+        return float("nan")
+    rx, ry = _ranks(x), _ranks(y)
+    rx, ry = rx - rx.mean(), ry - ry.mean()
+    denominator = np.sqrt((rx ** 2).sum() * (ry ** 2).sum())
+    return float((rx * ry).sum() / denominator) if denominator > 0 else float("nan")
+
+
+def _ranks(v: np.ndarray) -> np.ndarray:
+    """1-based ranks, tied values sharing the mean of their ranks."""
+    order = np.argsort(v, kind="stable")
+    ranks = np.empty(v.size)
+    ranks[order] = np.arange(1, v.size + 1)
+    for value in np.unique(v):
+        tied = v == value
+        ranks[tied] = ranks[tied].mean()
+    return ranks

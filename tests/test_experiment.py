@@ -139,3 +139,14 @@ def test_each_method_layout_gets_its_own_jobs() -> None:
     assert by_method["multitask"] == [("forward", ("T0", "T3"), 0), ("forward", ("T0", "T3"), 1)]
     assert by_method["reference"] == [("T0", ("T0",), 0), ("T0", ("T0",), 1),
                                       ("T3", ("T3",), 0), ("T3", ("T3",), 1)]
+
+
+def test_a_presets_method_sections_are_method_options_and_set_overrides_them() -> None:
+    presets = load_presets()
+    protocol = build_protocol(SUITE, presets["paper-code"], {}, None)
+    assert protocol.method_options["gem"]["memory_strength"] == 0.0
+    assert protocol.n_eval_episodes == 1 and protocol.sac.learning_starts == 257
+    overridden = build_protocol(SUITE, presets["paper-code"],
+                                parse_sets(["gem.memory_strength=0.5"]), None)
+    assert overridden.method_options["gem"]["memory_strength"] == 0.5
+    assert overridden.method_options["gem"]["trunk_only"] is True

@@ -22,7 +22,7 @@ def test_hand_computed_3x3() -> None:
     # BWT: ((3 − 10) + (6 − 20)) / 2
     assert metrics.backward_transfer(P) == pytest.approx(-10.5)
     # FWT: ((p[0,1] − b1) + (p[1,2] − b2)) / 2 = ((0 + 2) + (2 + 3)) / 2
-    assert metrics.forward_transfer(P, B) == pytest.approx(3.5)
+    assert metrics.zero_shot_transfer(P, B) == pytest.approx(3.5)
     np.testing.assert_allclose(metrics.forgetting(P), [10 - 3, 20 - 6])
     assert metrics.mean_forgetting(P) == pytest.approx(10.5)
     assert metrics.final_success(SUCCESS) == pytest.approx(0.5)
@@ -33,7 +33,7 @@ def test_no_forgetting_and_pure_transfer() -> None:
     p = np.array([[1.0, 5.0, 5.0], [1.0, 2.0, 5.0], [1.0, 2.0, 3.0]])
     assert metrics.backward_transfer(p) == 0.0
     assert metrics.mean_forgetting(p) == 0.0
-    assert metrics.forward_transfer(p, np.zeros(3)) == pytest.approx(5.0)
+    assert metrics.zero_shot_transfer(p, np.zeros(3)) == pytest.approx(5.0)
 
 
 def test_stacks_of_runs_score_each_run() -> None:
@@ -58,7 +58,7 @@ def test_shapes_checked() -> None:
     with pytest.raises(ValueError, match=r"\(\.\.\., K, K\)"):
         metrics.average_performance(np.zeros((2, 3)))
     with pytest.raises(ValueError, match="initial must have shape"):
-        metrics.forward_transfer(P, np.zeros(2))
+        metrics.zero_shot_transfer(P, np.zeros(2))
 
 
 def test_summary_std_is_sample_std_and_undefined_for_one_run() -> None:
@@ -102,3 +102,103 @@ def test_bootstrap_missing_runs_and_single_run() -> None:
     assert low <= point <= high
     point, low, high = metrics.iqm_with_ci(np.array([[1.0, 2.0, 3.0]]))
     assert point == 2.0 and np.isnan(low) and np.isnan(high)
+
+
+# -- issue 15: P_best, both forgettings, curves, Continual World's FT, rliable's comparisons --
+
+
+def test_forgetting_over_earlier_or_all_tasks() -> None:
+    # F = [7, 14]: over the K−1 earlier tasks 10.5; Continual World's (the last counting 0) 7
+    assert metrics.mean_forgetting(P) == pytest.approx(10.5)
+    assert metrics.mean_forgetting(P, "all") == pytest.approx(21 / 3)
+    assert np.isnan(metrics.mean_forgetting(np.array([[1.0]]), "all"))
+    with pytest.raises(ValueError, match="over must be one of"):
+        metrics.mean_forgetting(P, "last")
+
+
+def test_best_performance_skips_points_missing_a_task() -> None:
+    points = np.array([[[1.0, 3.0], [10.0, np.nan], [4.0, 4.0], [0.0, 2.0]],
+                       [[np.nan, np.nan], [np.nan, 1.0], [np.nan, np.nan], [5.0, -1.0]]])
+    np.testing.assert_allclose(metrics.best_performance(points), [4.0, 2.0])
+    assert np.isnan(metrics.best_performance(np.full((3, 2), np.nan)))
+
+
+def test_first_crossing() -> None:
+    steps = np.array([[0, 10, 20, 30], [0, 10, 20, 30]])
+    values = np.array([[0.0, 899.0, 900.0, 950.0], [0.0, 5.0, np.nan, np.nan]])
+    out = metrics.first_crossing(steps, values, 900.0)
+    assert out[0] == 20 and np.isnan(out[1])
+
+
+def test_normalise_and_auc_by_hand() -> None:
+    np.testing.assert_allclose(metrics.normalise(np.array([-100.0, 0.0, 450.0, 2000.0]),
+                                                 np.array(-100.0), np.array(900.0)),
+                               [0.0, 0.1, 0.55, 1.0])
+    assert np.isnan(metrics.normalise(np.array([1.0]), np.array(5.0), np.array(5.0))[0])
+    # trapezoids over t = 0, .5, 1 of y = 0, 1, 1: (0.25 + 0.5) / 1
+    assert metrics.normalised_auc(np.array([0, .5, 1.0]), np.array([0, 1, 1.0])) == 0.75
+    # NaN padding left out; a constant curve has its value as AUC
+    assert metrics.normalised_auc(np.array([0, 1.0, np.nan]), np.array([.3, .3, np.nan])) == (
+        pytest.approx(0.3))
+    assert np.isnan(metrics.normalised_auc(np.array([0.0]), np.array([1.0])))
+
+
+def test_cw_forward_transfer_by_hand() -> None:
+    # (0.75 − 0.5) / (1 − 0.5) = 0.5; worse than the reference: (0.2 − 0.6) / 0.4 = −1
+    np.testing.assert_allclose(metrics.cw_forward_transfer(np.array([0.75, 0.2]),
+                                                           np.array([0.5, 0.6])), [0.5, -1.0])
+    assert np.isnan(metrics.cw_forward_transfer(np.array(0.9), np.array(1.0)))
+
+
+SCORES_X = np.array([[0.2, 0.9], [0.6, 1.0], [0.4, 0.5]])  # 3 runs × 2 tasks
+SCORES_Y = np.array([[0.4, 0.5], [0.1, 0.7]])
+
+
+def test_performance_profile_and_optimality_gap_by_hand() -> None:
+    # scores 0.2 0.9 0.6 1.0 0.4 0.5: above 0.45 → 4/6, above 0.95 → 1/6, above 0 → 1
+    np.testing.assert_allclose(metrics.performance_profile(SCORES_X, np.array([0.0, .45, .95])),
+                               [1.0, 4 / 6, 1 / 6])
+    # shortfalls from 1: .8 .1 .4 0 .6 .5 → 2.4 / 6
+    assert metrics.optimality_gap(SCORES_X) == pytest.approx(0.4)
+    assert metrics.optimality_gap(SCORES_X, gamma=0.5) == pytest.approx((0.3 + 0.1) / 6)
+
+
+def test_probability_of_improvement_by_hand() -> None:
+    # task 0: x 0.2 0.6 0.4 vs y 0.4 0.1 → pairs won 1 + 2 + 1.5 (a tie at 0.4) = 4.5 of 6
+    # task 1: x 0.9 1.0 0.5 vs y 0.5 0.7 → 2 + 2 + 0.5 = 4.5 of 6
+    assert metrics.probability_of_improvement(SCORES_X, SCORES_Y) == pytest.approx(0.75)
+    assert metrics.probability_of_improvement(SCORES_Y, SCORES_X) == pytest.approx(0.25)
+
+
+def test_stratified_bootstrap_ci_of_comparisons() -> None:
+    point, low, high = metrics.bootstrap_ci(metrics.probability_of_improvement, SCORES_X,
+                                            SCORES_Y, reps=500, seed=1)
+    assert float(point) == pytest.approx(0.75) and low <= point <= high and low < high
+    profile, low, high = metrics.bootstrap_ci(
+        lambda s: metrics.performance_profile(s, np.array([0.45])), SCORES_X, reps=300)
+    assert profile.shape == low.shape == (1,) and low[0] <= profile[0] <= high[0]
+    # runs agree within each task: nothing varies under a stratified resample
+    same = np.array([[0.0, 1.0], [0.0, 1.0]])
+    assert metrics.bootstrap_ci(metrics.optimality_gap, same, reps=100)[1:] == (0.5, 0.5)
+    _, low, high = metrics.bootstrap_ci(metrics.optimality_gap, SCORES_X[:1])
+    assert np.isnan(low) and np.isnan(high)
+
+
+def test_difference_with_ci() -> None:
+    diff, low, high = metrics.difference_with_ci(np.array([10.0, 12.0, 11.0]),
+                                                 np.array([1.0, 2.0, 3.0]), reps=500)
+    assert diff == pytest.approx(9.0) and 0 < low <= diff <= high
+    diff, low, high = metrics.difference_with_ci(np.array([5.0]), np.array([4.0]))
+    assert diff == 1.0 and np.isnan(low) and np.isnan(high)
+
+
+def test_spearman_by_hand() -> None:
+    assert metrics.spearman(np.array([1.0, 2, 3]), np.array([10.0, 20, 30])) == pytest.approx(1)
+    assert metrics.spearman(np.array([1.0, 2, 3]), np.array([3.0, 2, 1])) == pytest.approx(-1)
+    # ranks x 1 2 3 4, y 1 3 2 4: d² = 0 1 1 0 → 1 − 6·2 / (4·15) = 0.8
+    assert metrics.spearman(np.array([1.0, 2, 3, 4]), np.array([1.0, 3, 2, 4])) == (
+        pytest.approx(0.8))
+    # a tie: y ranks 1.5 1.5 3 against 1 2 3 → Pearson of the ranks = √3/2
+    assert metrics.spearman(np.array([1.0, 2, 3]), np.array([5.0, 5, 9])) == (
+        pytest.approx(3 ** .5 / 2))
+    assert np.isnan(metrics.spearman(np.array([1.0]), np.array([2.0])))

@@ -98,7 +98,7 @@ def build(path: Path) -> str:
 
     single = store.get_or_create_experiment("single", {"sac": {"steps_per_task": STEPS}},
                                             provenance=PROV)
-    add_job(store, single, "packnet", "forward", FORWARD, 0, p=L2)  # no longer registered
+    add_job(store, single, "retired", "forward", FORWARD, 0, p=L2)  # not registered
     add_job(store, single, "sac", "forward", FORWARD, 0, p=SAC_FWD, initial=[-1, -2, -3])
     mixed = store.get_or_create_experiment("mixed", {"sac": {"steps_per_task": STEPS}},
                                            provenance=PROV)
@@ -145,7 +145,7 @@ def test_frames_read_every_job_and_place_evaluations(results) -> None:
 def test_unregistered_method_is_reported_last_as_other(url: str) -> None:
     table = method_table(load_results(url, "single"))
     assert list(zip(table.frame.category, table.frame.method, strict=True)) == [
-        ("baseline", "sac"), ("other", "packnet")]
+        ("baseline", "sac"), ("other", "retired")]
 
 
 def test_frames_can_leave_periodic_rows_out(url: str, results) -> None:
@@ -167,21 +167,22 @@ def table_rows(results, methods: list[str] | None = None, order_id: str | None =
 def test_table_cells_equal_hand_computation(results) -> None:
     rows = table_rows(results)
     oracle, rnd, sac, l2 = rows["oracle"], rows["random"], rows["sac"], rows["l2"]
-    assert (oracle["P_mean"], oracle["P_std"], oracle["runs"]) == (70, pytest.approx(200 ** .5), 2)
+    assert (oracle["P_final"], oracle["P_std"], oracle["runs"]) == (70, pytest.approx(200 ** .5), 2)
     assert oracle["IQM"] == pytest.approx((60 + 70 + 70 + 80) / 4)  # 50 60 70 70 80 90
-    assert (oracle["BWT"], oracle["forgetting"], oracle["FWT"], oracle["success"]) == (0, 0, 0, 1)
-    assert rnd["P_mean"] == -20 and np.isnan(rnd["P_std"]) and rnd["runs"] == 1
+    assert (oracle["BWT"], oracle["forgetting"], oracle["FWT_init"],
+            oracle["success"]) == (0, 0, 0, 1)
+    assert rnd["P_final"] == -20 and np.isnan(rnd["P_std"]) and rnd["runs"] == 1
     assert rnd["IQM"] == -20 and np.isnan(rnd["IQM_low"]) and np.isnan(rnd["IQM_high"])
-    assert (rnd["BWT"], rnd["FWT"], rnd["forgetting"], rnd["success"]) == (0, 0, 0, 0)
+    assert (rnd["BWT"], rnd["FWT_init"], rnd["forgetting"], rnd["success"]) == (0, 0, 0, 0)
     # sac forward: P 13, BWT −10.5, FWT 3.5 (b = −1 −2 −3), success 1.5 / 3
     # sac reverse: P 55/3, BWT ((5 − 20) + (10 − 30)) / 2 = −17.5, FWT (1 + 5) / 2, success 1/3
-    assert sac["P_mean"] == pytest.approx((13 + 55 / 3) / 2)
+    assert sac["P_final"] == pytest.approx((13 + 55 / 3) / 2)
     assert sac["P_std"] == pytest.approx((55 / 3 - 13) / 2 ** .5)
     assert sac["BWT"] == pytest.approx(-14.0) and sac["forgetting"] == pytest.approx(14.0)
-    assert sac["FWT"] == pytest.approx(3.25)
+    assert sac["FWT_init"] == pytest.approx(3.25)
     assert sac["success"] == pytest.approx((0.5 + 1 / 3) / 2)
     assert sac["IQM"] == pytest.approx((5 + 6 + 10 + 30) / 4)  # 3 5 6 10 30 40
-    assert (l2["P_mean"], l2["BWT"], l2["runs"], l2["category"]) == (100, 0, 1, "regularisation")
+    assert (l2["P_final"], l2["BWT"], l2["runs"], l2["category"]) == (100, 0, 1, "regularisation")
 
 
 def test_table_iqm_interval_strata_are_task_ids_not_positions(results) -> None:
@@ -204,23 +205,25 @@ def test_table_grouped_by_category_then_sorted_by_p(results) -> None:
 def test_table_filters_by_method_and_order(results) -> None:
     assert list(table_rows(results, ["sac", "random"])) == ["sac", "random"]
     rows = table_rows(results, order_id="reverse")
-    assert list(rows) == ["sac"] and rows["sac"]["P_mean"] == pytest.approx(55 / 3)
+    assert list(rows) == ["sac"] and rows["sac"]["P_final"] == pytest.approx(55 / 3)
 
 
 def test_markdown_cells(results) -> None:
     text = render(method_table(results), "md")
     lines = [line for line in text.splitlines() if line.startswith("| ")]
     cells = [[c.strip() for c in line.strip("|").split("|")] for line in lines]
-    assert cells[0] == ["category", "method", "P mean", "P std", "IQM [95 % CI]", "BWT", "FWT",
-                        "forgetting", "success", "runs"]
+    assert cells[0] == ["category", "method", "P final", "P std", "P best†", "IQM [95 % CI]",
+                        "BWT", "FWT init", "forgetting", "success", "runs"]
     by_method = {row[1]: row for row in cells[1:]}
-    assert by_method["oracle"][:4] == ["baseline", "oracle", "70.00", "14.14"]
-    assert by_method["oracle"][5:] == ["0.00", "0.00", "0.00", "100.0%", "2"]
-    assert by_method["random"][2:] == ["-20.00", "n/a", "-20.00 [n/a]", "0.00", "0.00", "0.00",
-                                       "0.0%", "1"]
+    assert by_method["oracle"][:5] == ["baseline", "oracle", "70.00", "14.14", "70.00"]
+    assert by_method["oracle"][6:] == ["0.00", "0.00", "0.00", "100.0%", "2"]
+    assert by_method["random"][2:] == ["-20.00", "n/a", "-20.00", "-20.00 [n/a]", "0.00", "0.00",
+                                       "0.00", "0.0%", "1"]
     _, low, high = metrics.iqm_with_ci(np.array([[3, 6, 30], [40, 10, 5]], float))
-    assert by_method["sac"][2:] == ["15.67", "3.77", f"12.75 [{low:.2f}, {high:.2f}]",
+    # P best: forward's best point is after task 2 (13), reverse's after task 2 (55/3)
+    assert by_method["sac"][2:] == ["15.67", "3.77", "15.67", f"12.75 [{low:.2f}, {high:.2f}]",
                                     "-14.00", "3.25", "14.00", "41.7%", "2"]
+    assert "† P best: each run's evaluation point" in text and "post hoc" in text
     assert "_3 of 9 jobs not complete and excluded" in text
 
 
@@ -228,7 +231,7 @@ def test_csv_json_latex_parse(results) -> None:
     table = method_table(results)
     frame = pd.read_csv(StringIO(render(table, "csv")))
     assert list(frame.method) == ["oracle", "sac", "random", "l2"]
-    assert frame.P_mean.tolist() == pytest.approx([70, (13 + 55 / 3) / 2, -20, 100])
+    assert frame.P_final.tolist() == pytest.approx([70, (13 + 55 / 3) / 2, -20, 100])
     assert frame.P_std.isna().tolist() == [False, False, True, True]
     data = json.loads(render(table, "json"))
     assert data["k"] == 3 and data["experiment"] == "exp" and data["note"] == table.note
@@ -398,8 +401,11 @@ def test_cli_figure_written_and_reported(url: str, tmp_path: Path) -> None:
     (["--table", "--db", "{url}", "--experiment", "exp", "--algo", "er"],
      "no complete job in experiment 'exp' yet (1 of 1 jobs not complete and excluded (er: 1 "
      "pending))"),
-    (["--db", "{url}"], "choose one of --table or --fig"),
-    (["--table", "--fig", "2", "--db", "{url}"], "choose one of --table or --fig"),
+    (["--db", "{url}"], "choose one of --table, --fig"),
+    (["--table", "--fig", "2", "--db", "{url}"], "choose one of --table, --fig"),
+    (["--learning", "--db", "{url}", "--experiment", "exp"],
+     "no reference runs in experiment 'exp'; add them with lrlbench run --algo reference"),
+    (["--fig", "2", "--against", "paper", "--db", "{url}"], "--against applies to --table"),
     (["--fig", "5", "--db", "{url}"], "unknown figure '5'"),
     (["--fig", "2", "--db", "{url}", "--out", "{tmp}/fig.jpg"], "choose a .png, .svg or .pdf"),
     (["--table", "--format", "html", "--db", "{url}"], "unknown format 'html'"),

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import typer
 
-from lrlbench.cli import db, report, run, tasks, train
+from lrlbench.cli import db, export, report, run, tasks, train
 from lrlbench.cli.common import UserError, console_err
 
 app = typer.Typer(
@@ -22,6 +22,7 @@ app.command("run")(run.run)
 app.command("resume")(run.resume)
 app.command("status")(run.status)
 app.command("report")(report.report)
+app.command("export")(export.export)
 
 
 def main() -> None:

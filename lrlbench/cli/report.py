@@ -1,4 +1,5 @@
-"""`lrlbench report`: Table 1 or one of Figs. 2–4 (or the p[i, j] matrix) from the database.
+"""`lrlbench report`: Table 1 (alone or beside the paper's or another database's), the
+reference runs' learning table, the per-task forgetting table, or one figure.
 
 Read-only: the database is never created or modified. Everything that leaves nothing to show
 (no database, no experiment, no complete run, mixed numbers of tasks; with --strict, jobs of
@@ -7,6 +8,7 @@ mixed code or setups) is a one-line UserError.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -17,16 +19,38 @@ from lrlbench.cli.common import UserError, console, console_err
 from lrlbench.cli.run import DEFAULT_DB, DbOption, db_url
 
 if TYPE_CHECKING:
+    import pandas as pd
+
     from lrlbench.report.frames import Results
 
 
 def report(
-    table: Annotated[bool, typer.Option("--table", help="Table 1: P per method (mean, std, "
-                                        "IQM with 95 % CI), BWT, FWT, forgetting, success.")]
+    table: Annotated[bool, typer.Option("--table", help="Table 1: P final and P best (post "
+                                        "hoc) per method, IQM with 95 % CI, BWT, zero-shot "
+                                        "FWT, Continual World's FT, forgetting, success.")]
     = False,
     fig: Annotated[str | None, typer.Option(
         "--fig", help="2: final return per task; 3: return along training, a panel per task; "
-        "4: P per task order; matrix: heatmap of the mean p(i, j) per method.")] = None,
+        "4: P per task order; matrix: heatmap of the mean p(i, j) per method; learning: the "
+        "reference runs' curves.")] = None,
+    learning: Annotated[bool, typer.Option(
+        "--learning", help="Per task of the reference runs: first step reaching --threshold, "
+        "best and final return, final success, over seeds.")] = False,
+    forgetting: Annotated[bool, typer.Option(
+        "--forgetting", help="Per method and task: forgetting F_j = p(j, j) − p(K−1, j).")]
+    = False,
+    threshold: Annotated[float, typer.Option(
+        "--threshold", help="Return that counts as learned (--learning, --fig learning).")]
+    = 900.0,
+    forgetting_over: Annotated[str, typer.Option(
+        "--forgetting-over", help="Table's mean forgetting over the K−1 'earlier' tasks, or "
+        "'all' K, the last counting 0 (Continual World).")] = "earlier",
+    ft_basis: Annotated[str, typer.Option(
+        "--ft-basis", help="Continual World's FT on 'return' (normalised by the random and "
+        "reference runs) or 'success'.")] = "return",
+    against: Annotated[str | None, typer.Option(
+        "--against", help="With --table: 'paper' (the paper's Table 1 and Spearman's rho) or "
+        "DB_URL[:EXPERIMENT] (P differences with bootstrap CIs; same protocol only).")] = None,
     experiment: Annotated[str | None, typer.Option(
         "--experiment", help="Experiment name (default: the latest).")] = None,
     algo: Annotated[list[str] | None, typer.Option(
@@ -45,18 +69,30 @@ def report(
         "revision, a dirty tree, or on different machines, devices or precisions.")] = False,
 ) -> None:
     """Table 1 or one figure of an experiment; works on partial results."""
+    from lrlbench.metrics import FORGETTING_OVER
     from lrlbench.report.figures import FIGURES, check_path
     from lrlbench.report.frames import ReportError, load_results
     from lrlbench.report.tables import FORMATS
+    from lrlbench.report.transfer import BASES
 
-    if table == (fig is not None):
-        raise UserError(f"choose one of --table or --fig {'|'.join(FIGURES)}")
+    modes = [n for n, on in (("--table", table), ("--fig", fig is not None),
+                             ("--learning", learning), ("--forgetting", forgetting)) if on]
+    if len(modes) != 1:
+        raise UserError(f"choose one of --table, --fig {'|'.join(FIGURES)}, --learning or "
+                        f"--forgetting")
     if fig is not None and fig not in FIGURES:
         raise UserError(f"unknown figure {fig!r}; valid: {', '.join(FIGURES)}")
     if fmt not in FORMATS:
         raise UserError(f"unknown format {fmt!r}; valid: {', '.join(FORMATS)}")
+    if forgetting_over not in FORGETTING_OVER:
+        raise UserError(f"unknown --forgetting-over {forgetting_over!r}; valid: "
+                        f"{', '.join(FORGETTING_OVER)}")
+    if ft_basis not in BASES:
+        raise UserError(f"unknown --ft-basis {ft_basis!r}; valid: {', '.join(BASES)}")
+    if against is not None and not table:
+        raise UserError("--against applies to --table")
     if fig is not None and fmt != "rich":
-        raise UserError("--format applies to --table; a figure's format is --out's suffix "
+        raise UserError("--format applies to tables; a figure's format is --out's suffix "
                         "(.png, .svg, .pdf)")
     if out is not None and not out.absolute().parent.is_dir():
         raise UserError(f"cannot write {out}: {out.absolute().parent} is not a directory")
@@ -64,23 +100,91 @@ def report(
     try:
         if fig is not None:
             out = check_path(out or Path("matrix.png" if fig == "matrix" else f"fig{fig}.png"))
-        results = load_results(db_url(db), experiment, periodic=fig == "3")
+        results = load_results(db_url(db), experiment,
+                               periodic=table or learning or fig in ("3", "learning"))
         if fig is not None:
-            _figure(results, methods, order, fig, out, strict)
+            _figure(results, methods, order, fig, out, strict, threshold)
+        elif learning:
+            from lrlbench.report.learning import HEADERS, learning_table
+
+            t = learning_table(results, threshold)
+            _emit(t.title, HEADERS, t.cells(), t.frame, [n for n in (t.note,) if n], fmt, out)
+        elif forgetting:
+            _forgetting(results, methods, order, fmt, out)
+        elif against is not None:
+            _against(results, methods, order, against, fmt, out)
         else:
-            _table(results, methods, order, fmt, out, strict)
+            _table(results, methods, order, fmt, out, strict, forgetting_over, ft_basis)
     except ReportError as e:
         raise UserError(str(e)) from None
 
 
+def _emit(title: str, headers: Sequence[str], cells: list[list[str]], frame: pd.DataFrame,
+          notes: list[str], fmt: str, out: Path | None) -> None:
+    """A report table other than Table 1, on the terminal (fitted to it) or as text."""
+    from lrlbench.report.render import Column, fitted, text_table
+
+    if fmt == "rich":
+        columns = [Column(h, 0 if n == 0 else 1, "left" if n == 0 else "right")
+                   for n, h in enumerate(headers)]
+        rich = fitted(title, columns, [(None, cells)], notes,
+                      console.width if out is None else 200)
+        if out is None:
+            console.print(rich)
+            return
+        with out.open("w") as f:
+            Console(file=f, width=200, color_system=None).print(rich)
+    else:
+        text = text_table(title, headers, cells, frame, notes, fmt)
+        if out is None:
+            typer.echo(text, nl=False)
+            return
+        out.write_text(text)
+    console.print(f"wrote {out} ({len(cells)} row(s))", highlight=False, soft_wrap=True)
+
+
+def _forgetting(results: Results, methods: list[str] | None, order: str | None, fmt: str,
+                out: Path | None) -> None:
+    from lrlbench.report.render import number
+    from lrlbench.report.tables import forgetting_table
+
+    frame = forgetting_table(results, methods, order)
+    cells = [[str(m), *(number(v) for v in row)] for m, row in zip(
+        frame.index, frame.to_numpy(), strict=True)]
+    _emit(f"experiment {results.experiment}: forgetting F_j = p[j, j] − p[K−1, j] per task, "
+          f"mean over complete runs", ("method", *map(str, frame.columns)), cells,
+          frame.reset_index(names="method"),
+          ["n/a: the task was last in every run (nothing after it to forget by)"], fmt, out)
+
+
+def _against(results: Results, methods: list[str] | None, order: str | None, against: str,
+             fmt: str, out: Path | None) -> None:
+    from lrlbench.report.compare import (
+        PAPER,
+        against_paper,
+        against_results,
+        split_against,
+    )
+    from lrlbench.report.frames import load_results
+
+    if against == PAPER:
+        c = against_paper(results, methods, order)
+    else:
+        url, name = split_against(against)
+        c = against_results(results, load_results(db_url(url), name, periodic=False),
+                            methods, order)
+    _emit(c.title, c.headers, c.cells, c.frame, c.notes, fmt, out)
+
+
 def _table(results: Results, methods: list[str] | None, order: str | None, fmt: str,
-           out: Path | None, strict: bool) -> None:
+           out: Path | None, strict: bool, forgetting_over: str, ft_basis: str) -> None:
     from lrlbench.report.tables import method_table, render, rich_table
 
-    t = method_table(results, methods, order, strict=strict)
+    t = method_table(results, methods, order, strict=strict, forgetting_over=forgetting_over,
+                     ft_basis=ft_basis)
     if fmt == "rich":
         if out is None:
-            console.print(rich_table(t))
+            console.print(rich_table(t, console.width))
             return
         with out.open("w") as f:
             Console(file=f, width=200, color_system=None).print(rich_table(t))
@@ -100,13 +204,13 @@ def _table(results: Results, methods: list[str] | None, order: str | None, fmt: 
 
 
 def _figure(results: Results, methods: list[str] | None, order: str | None, name: str,
-            path: Path, strict: bool) -> None:
+            path: Path, strict: bool, threshold: float) -> None:
     from lrlbench.report.figures import figure, figure_note, save_figure
 
-    drawn = figure(name, results, methods, order, strict=strict)
+    drawn = figure(name, results, methods, order, strict=strict, threshold=threshold)
     save_figure(drawn, path)
     panels = sum(ax.get_label() != "<colorbar>" for ax in drawn.axes)
-    label = "the matrix" if name == "matrix" else f"Fig. {name}"
+    label = {"matrix": "the matrix", "learning": "the learning curves"}.get(name, f"Fig. {name}")
     console.print(f"wrote {path} ({label}, {panels} panel(s), experiment "
                   f"{results.experiment})", highlight=False, soft_wrap=True)
     note = figure_note(drawn)

@@ -25,15 +25,20 @@ from sqlalchemy import Connection, Select, String, and_, func, select, type_coer
 
 from lrlbench.db.connection import Database
 from lrlbench.db.experiments import ExperimentRow, find_experiment
-from lrlbench.db.models import Attempt, EvalKind, Evaluation, Job, JobState
+from lrlbench.db.models import Attempt, EvalKind, Evaluation, Job, JobState, TrainLog
 from lrlbench.db.provenance import AttemptProvenance
-from lrlbench.db.queue import PROVENANCE_COLUMNS, EvalRow
+from lrlbench.db.queue import PROVENANCE_COLUMNS, EvalRow, TrainRow
 
 
 @dataclass(frozen=True)
 class StoredEvaluation(EvalRow):
     job_id: int
     created_at: datetime
+
+
+@dataclass(frozen=True)
+class StoredTrainRow(TrainRow):
+    job_id: int
 
 
 @dataclass(frozen=True)
@@ -54,8 +59,8 @@ class ResultJob:
 @dataclass(frozen=True)
 class Finals:
     """End-of-task arrays of n jobs, padded to their largest K: p[n, i, j] and success (n, K, K),
-    the initial b[n, j] (n, K), which cells were written (n, K, K), and task ids (n, K), where
-    NaN (and '') mark what was not evaluated (yet) or lies beyond a job's own K."""
+    the initial b[n, j] and its success (n, K), which cells were written (n, K, K), and task ids
+    (n, K), where NaN (and '') mark what was not evaluated (yet) or lies beyond a job's own K."""
 
     job_ids: np.ndarray
     p: np.ndarray
@@ -63,6 +68,7 @@ class Finals:
     initial: np.ndarray
     written: np.ndarray
     task_ids: np.ndarray
+    initial_success: np.ndarray
 
     def take(self, job_ids: Sequence[int] | np.ndarray) -> Finals:
         """The rows of these jobs, in this order, trimmed to their largest K."""
@@ -70,7 +76,7 @@ class Finals:
         k = int((self.task_ids[rows] != "").sum(axis=1).max()) if len(rows) else 0
         return Finals(self.job_ids[rows], self.p[rows, :k, :k], self.success[rows, :k, :k],
                       self.initial[rows, :k], self.written[rows, :k, :k],
-                      self.task_ids[rows, :k])
+                      self.task_ids[rows, :k], self.initial_success[rows, :k])
 
 
 @dataclass(frozen=True)
@@ -82,6 +88,7 @@ class Curves:
     j: np.ndarray
     step: np.ndarray
     mean_return: np.ndarray
+    success: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -145,6 +152,17 @@ def evaluations(db: Database, *, experiment_id: int | None = None, job_id: int |
                              r.n_episodes, r.job_id, r.created_at) for r in rows]
 
 
+def train_log(db: Database, experiment_id: int) -> list[StoredTrainRow]:
+    """Every training-log row of the experiment's jobs, by job then step (for exports)."""
+    stmt = (select(TrainLog.job_id, TrainLog.global_step, TrainLog.task_index,
+                   TrainLog.metrics_json)
+            .join(Job, Job.id == TrainLog.job_id).where(Job.experiment_id == experiment_id)
+            .order_by(TrainLog.job_id, TrainLog.global_step))
+    with db.reader.begin() as conn:
+        return [StoredTrainRow(r.global_step, r.task_index, json.loads(r.metrics_json),
+                               r.job_id) for r in conn.execute(stmt)]
+
+
 def _jobs(conn: Connection, experiment_id: int) -> list[ResultJob]:
     """Jobs joined to the attempt that holds (or finished) them: `jobs.attempt` is the fence,
     so the attempt that wrote the job's final state is the one numbered so."""
@@ -181,7 +199,7 @@ def _ends_query(experiment_id: int) -> Select[Any]:
 
 def _curves_query(experiment_id: int) -> Select[Any]:
     return (select(Evaluation.job_id, Evaluation.trained_task_index, Evaluation.eval_task_index,
-                   Evaluation.global_step, Evaluation.mean_return)
+                   Evaluation.global_step, Evaluation.mean_return, Evaluation.success_rate)
             .where(_of_experiment(experiment_id), Evaluation.kind == EvalKind.PERIODIC)
             .order_by(Evaluation.job_id, Evaluation.global_step, Evaluation.id))
 
@@ -204,6 +222,7 @@ def _finals(jobs: list[ResultJob], rows: list[tuple[Any, ...]]) -> Finals:
     ids = np.array([j.id for j in jobs], dtype=np.int64)
     p, success = np.full((n, k, k), np.nan), np.full((n, k, k), np.nan)
     initial, written = np.full((n, k), np.nan), np.zeros((n, k, k), bool)
+    initial_success = np.full((n, k), np.nan)
     task_ids = np.full((n, k), "", dtype=object)
     for row, job in enumerate(jobs):
         task_ids[row, :len(job.order)] = job.order
@@ -218,14 +237,15 @@ def _finals(jobs: list[ResultJob], rows: list[tuple[Any, ...]]) -> Finals:
         success[cells] = success_rate[final].astype(float)
         written[cells] = True
         initial[at[~final], j[~final]] = mean_return[~final].astype(float)
-    return Finals(ids, p, success, initial, written, task_ids)
+        initial_success[at[~final], j[~final]] = success_rate[~final].astype(float)
+    return Finals(ids, p, success, initial, written, task_ids, initial_success)
 
 
 def _curves(rows: list[tuple[Any, ...]]) -> Curves:
     if not rows:
         empty = np.zeros(0, np.int64)
-        return Curves(empty, empty, empty, empty, np.zeros(0))
-    job_id, i, j, step, mean_return = zip(*rows, strict=True)
+        return Curves(empty, empty, empty, empty, np.zeros(0), np.zeros(0))
+    job_id, i, j, step, mean_return, success = zip(*rows, strict=True)
     return Curves(np.asarray(job_id, np.int64), np.asarray(i, np.int64),
                   np.asarray(j, np.int64), np.asarray(step, np.int64),
-                  np.asarray(mean_return, float))
+                  np.asarray(mean_return, float), np.asarray(success, float))

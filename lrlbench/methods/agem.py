@@ -21,11 +21,14 @@ import torch
 from torch import Tensor
 
 from lrlbench.methods.common import (
+    BOOL,
     MEMORY_CAP,
     POSITIVE_INT,
+    REFERENCE,
     EpisodicMemoryMethod,
     check_options,
     flat,
+    optional,
 )
 from lrlbench.methods.registry import register
 from lrlbench.sac.hooks import TaskContext
@@ -44,10 +47,22 @@ class AGEMConfig:
     memory_cap_mb: float | None = None
     """Cap in MiB on all episodic memories together; None: no cap. Memories shrink evenly to
     stay under it."""
+    reference: str = "memory"
+    """"memory": the episodic memories (A-GEM); "buffer": fresh rows of the full past replay
+    buffers every update (the paper authors' code)."""
+    rows_per_task: int | None = None
+    """Reference rows from each past task; None: ⌈ref_batch_size / t⌉ (the authors' code: 256
+    from each)."""
+    reference_entropy: bool = True
+    """Whether the reference loss includes α log π; the authors' code uses − min Q alone."""
+    trunk_only: bool = False
+    """Project the trunk's gradient only (the authors' code); False: the full actor vector."""
 
     def __post_init__(self) -> None:
         check_options(self, memory_per_task=POSITIVE_INT, ref_batch_size=POSITIVE_INT,
-                      memory_cap_mb=MEMORY_CAP)
+                      memory_cap_mb=MEMORY_CAP, reference=REFERENCE,
+                      rows_per_task=optional(POSITIVE_INT), reference_entropy=BOOL,
+                      trunk_only=BOOL)
 
 
 @register("agem", config=AGEMConfig, category="gradient")
@@ -69,10 +84,18 @@ class AGEM(EpisodicMemoryMethod):
 
         Draws the batch and the policy noise from the agent's generator.
         """
-        agent, past = ctx.agent, self.past_tasks(ctx.task)
-        per_task = -(-self.config.ref_batch_size // len(past))
-        losses = [agent.actor_loss(k, self.memory.sample(k, per_task, agent.generator))
+        cfg, agent, past = self.config, ctx.agent, self.past_tasks(ctx.task)
+        per_task = cfg.rows_per_task or -(-cfg.ref_batch_size // len(past))
+        sources = agent.buffers if cfg.reference == "buffer" else None
+        losses = [agent.actor_loss(k, (sources[k].sample(per_task, agent.generator) if sources
+                                       else self.memory.sample(k, per_task, agent.generator)),
+                                   entropy=cfg.reference_entropy)
                   for k in past]
+        if cfg.trunk_only:
+            trunk_ids = {id(p) for p in agent.actor.trunk.parameters()}
+            grads = iter(torch.autograd.grad(torch.stack(losses).mean(),
+                                             [p for p in params if id(p) in trunk_ids]))
+            return tuple(next(grads) if id(p) in trunk_ids else None for p in params)
         return torch.autograd.grad(torch.stack(losses).mean(), params, allow_unused=True)
 
     def transform_grads(self, params: list[Tensor], ctx: TaskContext) -> None:

@@ -31,9 +31,11 @@ from torch import Tensor, nn
 from torch.nn.utils.rnn import pad_sequence
 
 from lrlbench.methods.common import (
+    BOOL,
     MEMORY_CAP,
     NON_NEGATIVE,
     POSITIVE_INT,
+    REFERENCE,
     EpisodicMemoryMethod,
     check_options,
     check_taps,
@@ -65,11 +67,21 @@ class GEMConfig:
     memory_cap_mb: float | None = None
     """Cap in MiB on all episodic memories together; None: no cap. Memories shrink evenly to
     stay under it."""
+    reference: str = "memory"
+    """"memory": each past task's episodic memory (GEM); "buffer": fresh rows of its full
+    replay buffer every update, memory_batch_size (or memory_per_task) of them (the paper
+    authors' code: 256)."""
+    reference_entropy: bool = True
+    """Whether the past-task loss includes α log π; the authors' code uses − min Q alone."""
+    trunk_only: bool = False
+    """Project the trunk's gradient only, leaving the past heads without a gradient (the
+    authors' code); False: the full actor vector, as GEM's formula."""
 
     def __post_init__(self) -> None:
         check_options(self, memory_per_task=POSITIVE_INT,
                       memory_batch_size=optional(POSITIVE_INT), memory_strength=NON_NEGATIVE,
-                      qp_eps=NON_NEGATIVE, memory_cap_mb=MEMORY_CAP)
+                      qp_eps=NON_NEGATIVE, memory_cap_mb=MEMORY_CAP, reference=REFERENCE,
+                      reference_entropy=BOOL, trunk_only=BOOL)
 
 
 class PastGradients(NamedTuple):
@@ -119,8 +131,16 @@ class GEM(EpisodicMemoryMethod):
             )
         return self._layout
 
-    def _batch(self, task: int, generator: torch.Generator) -> Batch:
-        size = self.config.memory_batch_size
+    def before_task(self, ctx: TaskContext) -> None:
+        if ctx.agent.config.single_head:
+            raise ValueError("gem does not support sac.single_head=true: its dual keeps each "
+                             "past task's head gradient separate, which a shared head is not")
+
+    def _batch(self, task: int, ctx: TaskContext) -> Batch:
+        size, generator = self.config.memory_batch_size, ctx.agent.generator
+        if self.config.reference == "buffer":
+            return ctx.agent.buffers[task].sample(size or self.config.memory_per_task,
+                                                  generator)
         if size is not None:
             return self.memory.sample(task, size, generator)
         return self.memory.whole(task)
@@ -136,7 +156,8 @@ class GEM(EpisodicMemoryMethod):
         losses, taps = [], []
         for k in past:
             with tap_linears(layout.linears) as task_taps:
-                losses.append(agent.actor_loss(k, self._batch(k, agent.generator)))
+                losses.append(agent.actor_loss(k, self._batch(k, ctx),
+                                               entropy=self.config.reference_entropy))
             check_taps(task_taps, layout.linears)
             taps.append(sorted(task_taps, key=lambda tap: layout.position[id(tap[0])]))
         heads = [list(agent.actor.heads[k].parameters()) for k in past]
@@ -170,13 +191,16 @@ class GEM(EpisodicMemoryMethod):
             return
         # Only now (a violation) in float64: GGᵀ = G_trunk G_trunkᵀ + diag(‖g_k,head‖²).
         trunk64 = past.trunk.double()
-        head_sq = torch.stack([flat(h).double().square().sum() for h in past.heads])
-        gram = trunk64 @ trunk64.T + torch.diag(head_sq)
+        gram = trunk64 @ trunk64.T
+        if not self.config.trunk_only:
+            gram += torch.diag(torch.stack([flat(h).double().square().sum() for h in past.heads]))
         v = solve_dual(gram, trunk64 @ g_trunk.double(), self.config.memory_strength,
                        self.config.qp_eps)
         step = (v @ trunk64).to(g_trunk.dtype)
         sizes = [g.numel() for g in grads]
         torch._foreach_add_([g.view(-1) for g in grads], list(step.split(sizes)))
+        if self.config.trunk_only:
+            return
         heads = ctx.agent.actor.heads
         for k, coef, head_grads in zip(past.tasks, v.tolist(), past.heads, strict=True):
             for p, grad in zip(heads[k].parameters(), head_grads, strict=True):

@@ -15,6 +15,11 @@ setups) are written under each figure.
   and labelled so, its curve as far as they got), the task's own training span shaded and
   every task boundary dotted.
 - Fig. 4 (`figure_orders`): P per method, one bar series per task order.
+- learning (`learning.figure_learning`): the reference runs' curves per task, ± std band.
+
+The multitask upper bound (trained on all tasks at once) appears in Figs. 2 and 4; Fig. 3 and
+the matrix leave it out, as it has no task-by-task training axis.
+
 - matrix (`figure_matrix`): a heatmap of the mean p[i, j] per method for one order, values
   printed in the cells while there are at most 400 cells in all (up to four methods at
   K = 10); cells not evaluated yet are grey.
@@ -35,9 +40,9 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 from matplotlib.ticker import FuncFormatter
 
-from lrlbench.report.frames import REFERENCES, ReportError, Results
+from lrlbench.report.frames import MULTITASK, REFERENCES, ReportError, Results
 
-FIGURES = ("2", "3", "4", "matrix")  # the CLI's --fig
+FIGURES = ("2", "3", "4", "matrix", "learning")  # the CLI's --fig
 SUFFIXES = (".png", ".svg", ".pdf")
 NOTE_GID = "lrlbench-note"
 BULLET = "• "
@@ -70,7 +75,7 @@ def save_figure(fig: Figure, path: Path) -> Path:
     return path
 
 
-def _grid(n: int, max_cols: int, panel: tuple[float, float], *, extra_width: float = 0.0,
+def grid(n: int, max_cols: int, panel: tuple[float, float], *, extra_width: float = 0.0,
           **kwargs: object) -> tuple[Figure, list[Axes]]:
     """n panels in rows of at most `max_cols` (plus `extra_width` inches for a legend beside
     them); the unused cells of the last row removed."""
@@ -84,7 +89,7 @@ def _grid(n: int, max_cols: int, panel: tuple[float, float], *, extra_width: flo
     return fig, axes[:n]
 
 
-def _note(fig: Figure, *notes: str | None) -> None:
+def add_note(fig: Figure, *notes: str | None) -> None:
     """Exclusions and caveats under the figure, as its x super-label: constrained layout makes
     room for it, so saving needs no second (bbox_inches='tight') drawing pass."""
     kept = [n for n in notes if n]
@@ -103,7 +108,7 @@ def figure_note(fig: Figure) -> str | None:
     return None
 
 
-def _steps(x: float, _pos: int) -> str:
+def format_steps(x: float, _pos: int) -> str:
     return f"{x / 1000:g}k" if abs(x) >= 1000 else f"{x:g}"
 
 
@@ -113,10 +118,11 @@ def _final_returns(results: Results) -> pd.DataFrame:
     finals = complete.finals()
     k = finals.p.shape[-1]
     jobs = complete.jobs
+    last, _ = complete.final_rows(finals)  # the multitask upper bound: its only row
     return pd.DataFrame({"method": np.repeat(jobs.method.to_numpy(), k),
                          "order_id": np.repeat(jobs.order_id.to_numpy(), k),
                          "job_id": np.repeat(finals.job_ids, k), "task_id": finals.task_ids.ravel(),
-                         "value": finals.p[:, -1, :].ravel()})
+                         "value": last.ravel()})
 
 
 def _task_axis(results: Results) -> list[str]:
@@ -144,7 +150,7 @@ def figure_final_per_task(results: Results, methods: Sequence[str] | None = None
     tasks = _task_axis(scope)
     x = np.arange(len(tasks))
     colour = colours(results)
-    fig, axes = _grid(len(chosen), 3, (max(4.0, 0.45 * len(tasks) + 1.5), 3.0), sharey=True,
+    fig, axes = grid(len(chosen), 3, (max(4.0, 0.45 * len(tasks) + 1.5), 3.0), sharey=True,
                       extra_width=LEGEND_WIDTH)
     for ax, method in zip(axes, chosen, strict=True):
         own = stats.loc[method].reindex(tasks)
@@ -171,7 +177,7 @@ def figure_final_per_task(results: Results, methods: Sequence[str] | None = None
     axes[0].set_ylabel("return after the last task, p[K−1, j]")
     fig.suptitle(f"{results.experiment}: final return per task (Fig. 2)")
     missing = [r for r in REFERENCES if r not in present]
-    _note(fig, scope.exclusion_note(partial=False),
+    add_note(fig, scope.exclusion_note(partial=False),
           f"no {' or '.join(missing)} runs in this experiment: reference(s) not drawn"
           if missing else None, provenance)
     return fig
@@ -193,7 +199,8 @@ def _drawable(results: Results, selected: Results
               ) -> tuple[int, str, tuple[str, ...], Results]:
     """K, the order's name and tasks, and the jobs that can be drawn (all but failed ones)."""
     order_name = str(selected.jobs.order_id.iloc[0])
-    drawn = selected.only(selected.drawable_ids())
+    drawn = selected.only(np.setdiff1d(selected.drawable_ids(),
+                                       selected.jobs.index[selected.jobs.method == MULTITASK]))
     if drawn.jobs.empty:
         raise ReportError(f"every selected job of order {order_name!r} in experiment "
                           f"{results.experiment!r} failed; nothing to draw")
@@ -217,7 +224,7 @@ def figure_curves(results: Results, methods: Sequence[str] | None = None,
     runs = drawn.jobs.method.value_counts()
     colour = colours(results)
     span = selected.steps_per_task
-    fig, axes = _grid(k, 5, (3.3, 2.6), sharex=True, sharey=True, extra_width=LEGEND_WIDTH)
+    fig, axes = grid(k, 5, (3.3, 2.6), sharex=True, sharey=True, extra_width=LEGEND_WIDTH)
     for j, ax in enumerate(axes):
         ax.axvspan(j * span, (j + 1) * span, color="gold", alpha=0.15, linewidth=0)
         ax.vlines(np.arange(1, k) * span, 0, 1, transform=ax.get_xaxis_transform(),
@@ -236,7 +243,7 @@ def figure_curves(results: Results, methods: Sequence[str] | None = None,
                                 c["mean"] + c["std"].fillna(0), color=colour[method],
                                 alpha=0.12, linewidth=0)
         ax.set_title(f"task {order[j]} (trained {j + 1}/{k})", fontsize=9)
-        ax.xaxis.set_major_formatter(FuncFormatter(_steps))
+        ax.xaxis.set_major_formatter(FuncFormatter(format_steps))
         ax.set_xlim(0, k * span)
     for ax in axes[-min(k, 5):]:
         ax.set_xlabel("environment steps", fontsize=8)
@@ -250,7 +257,7 @@ def figure_curves(results: Results, methods: Sequence[str] | None = None,
     fig.suptitle(f"{results.experiment}: return on each task along training, order "
                  f"{order_name} (Fig. 3)\nshaded: the task's own training; "
                  f"dotted: task boundaries; bands: ± std over runs", fontsize=10)
-    _note(fig, selected.exclusion_note(partial=True), order_note, provenance)
+    add_note(fig, selected.exclusion_note(partial=True), order_note, provenance)
     return fig
 
 
@@ -278,7 +285,7 @@ def figure_orders(results: Results, methods: Sequence[str] | None = None,
     ax.set_xlabel("method")
     ax.legend(title="task order", fontsize=8)
     ax.set_title(f"{results.experiment}: P per method and task order (Fig. 4)")
-    _note(fig, selected.exclusion_note(partial=False),
+    add_note(fig, selected.exclusion_note(partial=False),
           "one task order only: Fig. 4 compares orders" if len(orders) == 1 else None,
           provenance)
     return fig
@@ -299,7 +306,7 @@ def figure_matrix(results: Results, methods: Sequence[str] | None = None,
                           f"{results.experiment!r}; nothing to draw")
     values = np.concatenate([v[~np.isnan(v)] for v in means.values()])
     vmin, vmax = float(values.min()), float(values.max())
-    fig, axes = _grid(len(means), 4, (3.4, 3.2))
+    fig, axes = grid(len(means), 4, (3.4, 3.2))
     cmap = colormaps["viridis"].with_extremes(bad="0.85")
     image = None
     for ax, (method, mean) in zip(axes, means.items(), strict=True):
@@ -317,7 +324,7 @@ def figure_matrix(results: Results, methods: Sequence[str] | None = None,
     fig.colorbar(image, ax=axes, label="mean return p[i, j]", shrink=0.8)
     fig.suptitle(f"{results.experiment}: p[i, j] per method, order "
                  f"{order_name} (grey: not evaluated yet)", fontsize=10)
-    _note(fig, selected.exclusion_note(partial=True), order_note, provenance)
+    add_note(fig, selected.exclusion_note(partial=True), order_note, provenance)
     return fig
 
 
@@ -337,12 +344,17 @@ def _annotate(ax: Axes, mean: np.ndarray, vmin: float, vmax: float) -> None:
 
 
 def figure(name: str, results: Results, methods: Sequence[str] | None = None,
-           order_id: str | None = None, *, strict: bool = False) -> Figure:
+           order_id: str | None = None, *, strict: bool = False, threshold: float = 900.0
+           ) -> Figure:
     """The figure the CLI's `--fig NAME` draws. `order_id` restricts Figs. 2 and 4 to one order
     and chooses the order of Fig. 3 and the matrix (default: the experiment's first). Under it,
     a note when its jobs were computed by mixed code or setups; strict: a ReportError."""
-    draw = dict(zip(FIGURES, (figure_final_per_task, figure_curves, figure_orders,
-                              figure_matrix), strict=True)).get(name)
+    if name == "learning":  # its module draws with this one's helpers
+        from lrlbench.report.learning import figure_learning
+
+        return figure_learning(results, threshold)
+    draw = dict(zip(FIGURES[:4], (figure_final_per_task, figure_curves, figure_orders,
+                                  figure_matrix), strict=True)).get(name)
     if draw is None:
         raise ReportError(f"unknown figure {name!r}; valid: {', '.join(FIGURES)}")
     return draw(results, methods, order_id, strict=strict)

@@ -11,12 +11,19 @@ incomplete. Failed jobs enter nothing. The x position of an evaluation on the tr
 is its global step, except that the final evaluation after task i is placed at
 (i + 1) · steps_per_task and the initial one at 0: a method that never trains (random) records
 global step 0 for every evaluation.
+
+Two kinds of job are not lifelong runs. *Reference runs* (method "reference", one task each,
+single-task SAC from scratch) are left out of every selection unless asked for by name; the
+learning report and Continual World's FT read them (`reference_runs`). The *multitask* upper
+bound trains all K tasks jointly: its p matrix has one row (i = 0), so it is complete with K
+final evaluations and `final_rows` reads its row 0 where other jobs' last row is read.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -27,6 +34,8 @@ from lrlbench.db.results import Curves, Finals, read_results
 
 REFERENCES = ("oracle", "random")  # the upper and lower references of Fig. 2
 UNREGISTERED = "other"  # the category of a method this lrlbench no longer registers
+REFERENCE_RUN, MULTITASK = "reference", "multitask"  # the runner's special jobs
+SPECIAL = {MULTITASK: "upper bound", REFERENCE_RUN: "reference run"}  # their categories
 
 
 class ReportError(Exception):
@@ -40,7 +49,8 @@ class Results:
     `jobs` columns: method, category, order_id, order (tuple of task ids), seed, state, k,
     complete, provenance (of the attempt that finished the job; None: never claimed). `ends`
     holds the end-of-task arrays of every job of the experiment, `curves` the periodic
-    evaluations when they were read (for Fig. 3).
+    evaluations when they were read, `protocol` and `protocol_hash` the experiment's stored
+    config and its hash (what a comparison of two result sets checks).
     """
 
     experiment: str
@@ -49,11 +59,16 @@ class Results:
     jobs: pd.DataFrame
     ends: Finals
     curves: Curves | None
+    protocol: dict[str, Any] = field(default_factory=dict)  # the experiment's stored config
+    protocol_hash: str = ""
 
     def select(self, methods: Sequence[str] | None = None, order_id: str | None = None
                ) -> Results:
-        """The jobs of these methods (all if None) and this order (all if None)."""
+        """The jobs of these methods (all but reference runs if None) and this order (all if
+        None)."""
         keep = pd.Series(True, index=self.jobs.index)
+        if not methods:
+            keep &= self.jobs.method != REFERENCE_RUN
         if methods:
             present = set(self.jobs.method)
             missing = [m for m in methods if m not in present]
@@ -153,6 +168,50 @@ class Results:
             notes.append(f"{int(failed.sum())} failed job(s) excluded ({describe(failed)})")
         return "; ".join(notes)
 
+    def run_performance(self) -> dict[str, np.ndarray]:
+        """P_final of every complete run of the selection, by method (registry order)."""
+        complete = self.complete()
+        finals = complete.finals()
+        last, _ = complete.final_rows(finals)
+        owner = complete.jobs.method.to_numpy()
+        return {m: last[owner == m].mean(axis=-1) for m in complete.methods()}
+
+    def reference_runs(self) -> Results:
+        """The reference runs (single-task SAC), any order; a ReportError when there are none."""
+        if REFERENCE_RUN not in set(self.jobs.method):
+            raise ReportError(f"no reference runs in experiment {self.experiment!r}; add them "
+                              f"with lrlbench run --algo reference")
+        return replace(self, jobs=self.jobs[self.jobs.method == REFERENCE_RUN])
+
+    def final_rows(self, finals: Finals) -> tuple[np.ndarray, np.ndarray]:
+        """Returns and success (n, K) at the end of each job of `finals`: the last row of p,
+        row 0 for the multitask upper bound (its only row)."""
+        single = (self.jobs.method.loc[finals.job_ids] == MULTITASK).to_numpy()
+        row = np.where(single, 0, finals.p.shape[-1] - 1)
+        n = np.arange(len(row))
+        return finals.p[n, row], finals.success[n, row]
+
+    def evaluation_points(self, finals: Finals) -> np.ndarray:
+        """(n, points, K) returns at every evaluation point of each job of `finals` (initial,
+        every periodic one, every final one), NaN-padded: what P_best chooses from."""
+        blocks = [finals.initial[:, None, :], finals.p]
+        c = self.curves
+        if c is not None and c.job_id.size:
+            mine = np.isin(c.job_id, finals.job_ids)
+            frame = pd.DataFrame({"n": np.searchsorted(finals.job_ids, c.job_id[mine]),
+                                  "i": c.i[mine], "step": c.step[mine], "j": c.j[mine],
+                                  "v": c.mean_return[mine]})
+            wide = frame.groupby(["n", "i", "step", "j"]).v.last().unstack("j")
+            if not wide.empty:
+                rows = wide.index.get_level_values("n").to_numpy()
+                point = wide.groupby(level="n").cumcount().to_numpy()
+                periodic = np.full((len(finals.job_ids), point.max() + 1, finals.p.shape[-1]),
+                                   np.nan)
+                periodic[rows[:, None], point[:, None], wide.columns.to_numpy()[None, :]] = (
+                    wide.to_numpy())
+                blocks.append(periodic)
+        return np.concatenate(blocks, axis=1)
+
     def finals(self, job_ids: np.ndarray | None = None) -> Finals:
         """End-of-task arrays of these jobs (default: the selection); NaN where not evaluated."""
         self.k()  # one K, or a ReportError
@@ -171,22 +230,25 @@ class Results:
     @property
     def evaluations(self) -> pd.DataFrame:
         """The selected jobs' evaluations, long: job_id, kind, i (trained position, −1 initial),
-        j (evaluated position), x (position on the training axis), mean_return."""
+        j (evaluated position), x (position on the training axis), mean_return, success."""
         ends = self.ends.take(self.jobs.index.to_numpy())
         n, i, j = np.nonzero(ends.written)
         initial_n, initial_j = np.nonzero(~np.isnan(ends.initial))
         parts = [pd.DataFrame({"job_id": ends.job_ids[initial_n], "kind": "initial", "i": -1,
                                "j": initial_j, "x": 0,
-                               "mean_return": ends.initial[initial_n, initial_j]}),
+                               "mean_return": ends.initial[initial_n, initial_j],
+                               "success": ends.initial_success[initial_n, initial_j]}),
                  pd.DataFrame({"job_id": ends.job_ids[n], "kind": "final", "i": i, "j": j,
                                "x": (i + 1) * self.steps_per_task,
-                               "mean_return": ends.p[n, i, j]})]
+                               "mean_return": ends.p[n, i, j],
+                               "success": ends.success[n, i, j]})]
         if self.curves is not None:
             c = self.curves
             mine = np.isin(c.job_id, ends.job_ids)
             parts.append(pd.DataFrame({"job_id": c.job_id[mine], "kind": "periodic",
                                        "i": c.i[mine], "j": c.j[mine], "x": c.step[mine],
-                                       "mean_return": c.mean_return[mine]}))
+                                       "mean_return": c.mean_return[mine],
+                                       "success": c.success[mine]}))
         return pd.concat(parts, ignore_index=True)
 
 
@@ -206,16 +268,17 @@ def load_results(url: str, experiment: str | None = None, *, periodic: bool = Tr
     methods = [j.method for j in read.jobs]
     categories, by_method = _categories(list(dict.fromkeys(methods)))
     k = np.array([len(j.order) for j in read.jobs])
+    expected = np.where(np.array(methods) == MULTITASK, k, k ** 2)  # multitask: one row
     jobs = pd.DataFrame({
         "method": methods, "category": [by_method[m] for m in methods],
         "order_id": [j.order_id for j in read.jobs], "order": [j.order for j in read.jobs],
         "seed": [j.seed for j in read.jobs], "state": [j.state.value for j in read.jobs], "k": k,
         "complete": (np.array([j.state == JobState.DONE for j in read.jobs], bool)
-                     & (read.finals.written.sum(axis=(1, 2)) == k ** 2)),
+                     & (read.finals.written.sum(axis=(1, 2)) == expected)),
         "provenance": [j.provenance for j in read.jobs],
     }, index=pd.Index(read.finals.job_ids, name="job_id"))
     return Results(read.experiment.name, read.experiment.steps_per_task, categories, jobs,
-                   read.finals, read.curves)
+                   read.finals, read.curves, read.experiment.config, read.experiment.config_hash)
 
 
 def _categories(methods: Sequence[str]) -> tuple[tuple[str, ...], dict[str, str]]:
@@ -223,5 +286,7 @@ def _categories(methods: Sequence[str]) -> tuple[tuple[str, ...], dict[str, str]
     from lrlbench.methods.registry import CATEGORIES, available
 
     known = available()
-    return (*CATEGORIES, UNREGISTERED), {
-        m: known[m].category if m in known else UNREGISTERED for m in methods}
+    order = (CATEGORIES[0], SPECIAL[MULTITASK], *CATEGORIES[1:], SPECIAL[REFERENCE_RUN],
+             UNREGISTERED)
+    return order, {m: SPECIAL.get(m) or (known[m].category if m in known else UNREGISTERED)
+                   for m in methods}

@@ -1,13 +1,16 @@
 """Table 1: one row per method, P across runs with its spread and IQM, and the transfer metrics.
 
-Rows are grouped by category in the registry's order (baseline, regularisation, gradient,
-memory, expansion), as the paper's Table 1 groups methods, and sorted by P mean, best first,
-within each group; the category is also a column, so CSV and JSON rows stand alone. Runs are
-the complete jobs (every order and seed of the selection). P mean and std are over runs
-(std n/a for one run); IQM pools the runs × tasks final returns p[K−1, j], its interval
-resamples runs within each task (stratum = task id; see `lrlbench.metrics.iqm_with_ci`), with
-the same seed for every method so a method's interval does not depend on which others are
-shown. BWT, FWT, forgetting and success are means over runs.
+Rows are grouped by category in the registry's order (baseline, the multitask upper bound,
+regularisation, gradient, memory, expansion), as the paper's Table 1 groups methods, and sorted
+by P_final mean, best first, within each group; the category is also a column, so CSV and JSON
+rows stand alone. Runs are the complete jobs (every order and seed of the selection). P_final
+mean and std are over runs (std n/a for one run); P_best is each run's best evaluation point
+(a post-hoc choice, `metrics.best_performance`), averaged over runs; IQM pools the runs × tasks
+final returns, its interval resamples runs within each task (stratum = task id; see
+`lrlbench.metrics.iqm_with_ci`), with the same seed for every method so a method's interval does
+not depend on which others are shown. BWT, zero-shot FWT, Continual World's FT (only when the
+experiment has reference runs), forgetting and success are means over runs. The multitask upper
+bound has a single-row p: P and success only.
 """
 
 from __future__ import annotations
@@ -19,38 +22,55 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from rich import box
 from rich.table import Table
-from rich.text import Text
 
 from lrlbench import metrics
-from lrlbench.report.frames import Results
+from lrlbench.report.frames import MULTITASK, Results
+from lrlbench.report.render import Column, fitted, tex
+from lrlbench.report.transfer import DEFAULT_BASIS, forward_transfer
 
 FORMATS = ("rich", "md", "csv", "latex", "json")  # the CLI's --format (rich: `rich_table`)
-HEADERS = ("category", "method", "P mean", "P std", "IQM [95 % CI]", "BWT", "FWT", "forgetting",
-           "success", "runs")
+# (frame key, header, priority when the terminal is narrow: 0 never dropped, highest first)
+COLUMNS = (("category", "category", 0), ("method", "method", 0), ("P_final", "P final", 1),
+           ("P_std", "P std", 2), ("P_best", "P best†", 2), ("IQM", "IQM [95 % CI]", 6),
+           ("BWT", "BWT", 3), ("FWT_init", "FWT init", 5), ("FT", "FT (CW)", 3),
+           ("forgetting", "forgetting", 3), ("success", "success", 3), ("runs", "runs", 4))
+P_BEST_NOTE = ("† P best: each run's evaluation point with the highest mean return over the K "
+               "tasks, chosen post hoc (as the paper's authors chose checkpoints); optimistic, "
+               "not a held-out selection")
+CW_FORGETTING_NOTE = ("forgetting: mean over all K tasks, the last counting 0 "
+                      "(Continual World's convention)")
 
 
 @dataclass(frozen=True)
 class MethodTable:
     """The numbers (`frame`, one row per method, NaN where undefined), what they exclude
-    (`note`), and whether the runs were computed by mixed code or setups (`provenance`)."""
+    (`note`), whether the runs were computed by mixed code or setups (`provenance`), and the
+    caveats every rendering repeats (`caveats`: P_best is post hoc, FT's reference)."""
 
     experiment: str
     k: int
     frame: pd.DataFrame
     note: str | None
     provenance: str | None = None
+    caveats: tuple[str, ...] = ()
+    has_ft: bool = False
 
     @property
     def notes(self) -> list[str]:
         """What is printed under the table, one line each."""
-        return [n for n in (self.note, self.provenance) if n]
+        return [n for n in (self.note, self.provenance, *self.caveats) if n]
+
+    @property
+    def columns(self) -> list[tuple[str, str, int]]:
+        """The displayed columns: FT only when the experiment has reference runs."""
+        return [c for c in COLUMNS if c[0] != "FT" or self.has_ft]
 
 
 def method_table(results: Results, methods: Sequence[str] | None = None,
                  order_id: str | None = None, *, reps: int = metrics.BOOTSTRAP_REPS,
-                 seed: int = 0, strict: bool = False) -> MethodTable:
+                 seed: int = 0, strict: bool = False, forgetting_over: str = "earlier",
+                 ft_basis: str = DEFAULT_BASIS) -> MethodTable:
     """Table 1 over the complete jobs of `methods` and `order_id` (all if None); a ReportError
     if there are none, or (strict) if they were computed by mixed code or setups."""
     selected = results.select(methods, order_id)
@@ -58,26 +78,61 @@ def method_table(results: Results, methods: Sequence[str] | None = None,
     provenance = complete.provenance_note(strict=strict)
     finals = complete.finals()
     order, jobs = complete.methods(), complete.jobs
-    run = metrics.run_metrics(finals.p, finals.success, finals.initial)
+    run = metrics.run_metrics(finals.p, finals.success, finals.initial,
+                              forgetting_over=forgetting_over)
+    last, last_success = complete.final_rows(finals)
+    best = metrics.best_performance(complete.evaluation_points(finals))
     owner = jobs.method.to_numpy()
+    lifelong = owner != MULTITASK
+    transfer = forward_transfer(results, finals.job_ids[lifelong], ft_basis)
+    ft = np.full(len(owner), np.nan)
+    ft[lifelong] = transfer.ft
     rows = []
     for method in order:
         mine = owner == method
-        performance = metrics.summarise(run.performance[mine])
-        iqm, low, high = metrics.iqm_with_ci(_by_task(finals.p[mine, -1], finals.task_ids[mine]),
+        performance = metrics.summarise(last[mine].mean(axis=-1))
+        iqm, low, high = metrics.iqm_with_ci(_by_task(last[mine], finals.task_ids[mine]),
                                              reps=reps, seed=seed)
         rows.append({"category": jobs.category[mine].iloc[0], "method": method,
-                     "P_mean": performance.mean, "P_std": performance.std, "IQM": iqm,
-                     "IQM_low": low, "IQM_high": high, "BWT": run.bwt[mine].mean(),
-                     "FWT": run.fwt[mine].mean(), "forgetting": run.forgetting[mine].mean(),
-                     "success": run.success[mine].mean(), "runs": performance.n})
+                     "P_final": performance.mean, "P_std": performance.std,
+                     "P_best": best[mine].mean(), "IQM": iqm, "IQM_low": low,
+                     "IQM_high": high, "BWT": run.bwt[mine].mean(),
+                     "FWT_init": run.fwt[mine].mean(), "FT": ft[mine].mean(),
+                     "forgetting": run.forgetting[mine].mean(),
+                     "success": last_success[mine].mean(axis=-1).mean(),
+                     "runs": performance.n})
     rank = {c: n for n, c in enumerate(results.categories)}
     frame = pd.DataFrame(rows)
     frame = (frame.assign(rank=frame.category.map(rank))
-             .sort_values(["rank", "P_mean"], ascending=[True, False], kind="stable")
+             .sort_values(["rank", "P_final"], ascending=[True, False], kind="stable")
              .drop(columns="rank").reset_index(drop=True))
+    has_ft = "reference" in set(results.jobs.method)
+    ft_note = (f"FT (CW): Continual World's forward transfer on {ft_basis}-normalised curves "
+               f"against the reference runs" if has_ft else None)
+    caveats = tuple(n for n in (P_BEST_NOTE, ft_note, transfer.note,
+                                CW_FORGETTING_NOTE if forgetting_over == "all" else None) if n)
     return MethodTable(results.experiment, finals.p.shape[-1], frame,
-                       selected.exclusion_note(partial=False), provenance)
+                       selected.exclusion_note(partial=False), provenance, caveats, has_ft)
+
+
+def forgetting_table(results: Results, methods: Sequence[str] | None = None,
+                     order_id: str | None = None) -> pd.DataFrame:
+    """Per method (rows) and task id (columns): F_j = p[j, j] − p[K−1, j] averaged over the
+    complete runs; NaN where a task was always last (nothing after it to forget by) and for
+    the multitask upper bound (one row, nothing forgotten by construction)."""
+    complete = results.select(methods, order_id).complete()
+    finals = complete.finals()
+    forgot = metrics.forgetting(finals.p)  # (runs, K−1), by position
+    k = finals.p.shape[-1]
+    padded = np.concatenate([forgot, np.full((len(forgot), 1), np.nan)], axis=1)
+    frame = pd.DataFrame({"method": np.repeat(complete.jobs.method.to_numpy(), k),
+                          "task": finals.task_ids.ravel(), "F": padded.ravel()})
+    frame = frame[frame.method != MULTITASK]
+    tasks = list(dict.fromkeys(t for o in complete.orders() for t in complete.order_tasks(o)))
+    wide = frame.groupby(["method", "task"], sort=False).F.mean().unstack("task")
+    kept = [m for m in complete.methods() if m in wide.index]
+    return wide.reindex(index=kept, columns=tasks).assign(
+        mean=frame.groupby("method").F.mean().reindex(kept))
 
 
 def _by_task(last_rows: np.ndarray, task_ids: np.ndarray) -> np.ndarray:
@@ -94,13 +149,20 @@ def _num(x: float) -> str:
     return "n/a" if math.isnan(x) else f"{x:.2f}"
 
 
-def _cells(row: pd.Series) -> list[str]:
+def _cells(row: pd.Series, columns: Sequence[tuple[str, str, int]]) -> list[str]:
     """One row as displayed: two decimals, success in percent, 'n/a' where undefined."""
-    ci = ("n/a" if math.isnan(row.IQM_low) else f"{row.IQM_low:.2f}, {row.IQM_high:.2f}")
-    success = "n/a" if math.isnan(row.success) else f"{100 * row.success:.1f}%"
-    return [row.category, row.method, _num(row.P_mean), _num(row.P_std),
-            f"{_num(row.IQM)} [{ci}]", _num(row.BWT), _num(row.FWT), _num(row.forgetting),
-            success, str(row.runs)]
+    out = []
+    for key, _, _ in columns:
+        if key == "IQM":
+            ci = ("n/a" if math.isnan(row.IQM_low) else f"{row.IQM_low:.2f}, {row.IQM_high:.2f}")
+            out.append(f"{_num(row.IQM)} [{ci}]")
+        elif key == "success":
+            out.append("n/a" if math.isnan(row.success) else f"{100 * row.success:.1f}%")
+        elif key in ("category", "method", "runs"):
+            out.append(str(row[key]))
+        else:
+            out.append(_num(row[key]))
+    return out
 
 
 def _title(table: MethodTable) -> str:
@@ -108,23 +170,14 @@ def _title(table: MethodTable) -> str:
             f"(K = {table.k}), grouped by category, best P first")
 
 
-def rich_table(table: MethodTable) -> Table:
-    """For the terminal: the category as a heading row over its methods (a column fewer, so
-    the table fits 100 columns), the exclusions as the caption."""
-    out = Table(title=_title(table), caption="\n".join(table.notes) or None,
-                box=box.SIMPLE_HEAD)
-    out.add_column(HEADERS[1])
-    for header in HEADERS[2:]:
-        out.add_column(header, justify="right")
-    previous = None
-    for _, row in table.frame.iterrows():
-        if row.category != previous:
-            if previous is not None:
-                out.add_section()
-            out.add_row(Text(row.category, style="bold"))
-        out.add_row(*(Text(c) for c in _cells(row)[1:]))
-        previous = row.category
-    return out
+def rich_table(table: MethodTable, width: int = 200) -> Table:
+    """For the terminal: the category as a heading row over its methods, the notes as the
+    caption, low-priority columns left out (and named) where `width` columns are too few."""
+    columns = [c for c in table.columns if c[0] != "category"]
+    sections = [(str(category), [_cells(row, columns) for _, row in group.iterrows()])
+                for category, group in table.frame.groupby("category", sort=False)]
+    return fitted(_title(table), [Column(h, p, "left" if p == 0 else "right")
+                                  for _, h, p in columns], sections, table.notes, width)
 
 
 def render(table: MethodTable, fmt: str) -> str:
@@ -135,12 +188,14 @@ def render(table: MethodTable, fmt: str) -> str:
         rows = [{k: (None if isinstance(v, float) and math.isnan(v) else v)
                  for k, v in record.items()} for record in table.frame.to_dict("records")]
         return json.dumps({"experiment": table.experiment, "k": table.k, "rows": rows,
-                           "note": table.note, "provenance": table.provenance}, indent=2,
-                          allow_nan=False) + "\n"
+                           "note": table.note, "provenance": table.provenance,
+                           "caveats": list(table.caveats)}, indent=2, allow_nan=False) + "\n"
     if fmt == "md":
-        lines = [f"**{_title(table)}**", "", "| " + " | ".join(HEADERS) + " |",
-                 "|" + "|".join(["---"] * 2 + ["---:"] * (len(HEADERS) - 2)) + "|"]
-        lines += ["| " + " | ".join(_cells(row)) + " |" for _, row in table.frame.iterrows()]
+        headers = [h for _, h, _ in table.columns]
+        lines = [f"**{_title(table)}**", "", "| " + " | ".join(headers) + " |",
+                 "|" + "|".join(["---"] * 2 + ["---:"] * (len(headers) - 2)) + "|"]
+        lines += ["| " + " | ".join(_cells(row, table.columns)) + " |"
+                  for _, row in table.frame.iterrows()]
         return "\n".join(lines + [f"\n_{n}_" for n in table.notes]) + "\n"
     if fmt == "latex":
         return _latex(table)
@@ -149,23 +204,15 @@ def render(table: MethodTable, fmt: str) -> str:
 
 def _latex(table: MethodTable) -> str:
     """A booktabs tabular (needs \\usepackage{booktabs}), a midrule between categories."""
-    lines = [f"% {_title(table)}", r"\begin{tabular}{ll" + "r" * (len(HEADERS) - 2) + "}",
-             r"\toprule", " & ".join(_tex(h) for h in HEADERS) + r" \\", r"\midrule"]
+    headers = [h for _, h, _ in table.columns]
+    lines = [f"% {_title(table)}", r"\begin{tabular}{ll" + "r" * (len(headers) - 2) + "}",
+             r"\toprule", " & ".join(tex(h) for h in headers) + r" \\", r"\midrule"]
     previous = None
     for _, row in table.frame.iterrows():
         if previous is not None and row.category != previous:
             lines.append(r"\midrule")
-        lines.append(" & ".join(_tex(c) for c in _cells(row)) + r" \\")
+        lines.append(" & ".join(tex(c) for c in _cells(row, table.columns)) + r" \\")
         previous = row.category
     lines += [r"\bottomrule", r"\end{tabular}"]
-    lines += [r"\par\footnotesize " + _tex(n) for n in table.notes]
+    lines += [r"\par\footnotesize " + tex(n) for n in table.notes]
     return "\n".join(lines) + "\n"
-
-
-_TEX = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
-        "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}",
-        "−": "-"}
-
-
-def _tex(text: str) -> str:
-    return "".join(_TEX.get(c, c) for c in text)

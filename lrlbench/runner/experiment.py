@@ -202,7 +202,12 @@ def check_method_options(options: dict[str, dict[str, Any]]) -> None:
 
 def build_protocol(suite: Suite, preset: dict[str, Any], sets: dict[str, dict[str, Any]],
                    steps_per_task: int | None) -> Protocol:
-    """Preset values, then `--set` overrides, validated into a Protocol."""
+    """Preset values, then `--set` overrides, validated into a Protocol. A preset's method
+    sections (`[paper-code.gem]`) are method options like `--set gem.…`, which override them."""
+    sets = {**sets}
+    for name, values in preset.items():
+        if isinstance(values, dict) and name != "sac":
+            sets[name] = {**values, **sets.get(name, {})}
     sac_options = {**preset.get("sac", {}), **sets.pop("sac", {})}
     runner = {k: preset[k] for k in PROTOCOL_KEYS if k in preset} | sets.pop("runner", {})
     if steps_per_task is not None:

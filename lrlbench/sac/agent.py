@@ -119,8 +119,13 @@ class SACAgent:
         return self.np_rng.uniform(-1.0, 1.0, self.act_dim).astype(np.float32)
 
     def explore(self, obs: np.ndarray, task: int) -> np.ndarray:
-        """Training-time action: uniform for the task's first ``random_steps``, then sampled."""
+        """Training-time action: uniform for the task's first ``random_steps`` (or the policy
+        of the head the method's ``exploration_task`` names), then sampled."""
         if self.buffers[task].num_added < self.config.random_steps:
+            if "exploration_task" in self._hooks:
+                head = self.method.exploration_task(self._ctx(task))
+                if head is not None:
+                    return self.act(obs, head, deterministic=False)
             return self.random_action()
         return self.act(obs, task, deterministic=False)
 
@@ -146,8 +151,11 @@ class SACAgent:
 
     # ----------------------------------------------------------------- task boundaries
     def begin_task(self, task: int) -> None:
-        """Mark ``task`` as current and run the method's ``before_task`` hook."""
+        """Mark ``task`` as current and run the method's ``before_task`` hook; with
+        ``reset_optimizer``, a new task after the first gets a fresh actor Adam."""
         if task not in self.context.seen_tasks:
+            if self.config.reset_optimizer and self.context.seen_tasks:
+                self.actor_optimizer = _adam(self.actor.parameters(), self.config.actor_lr)
             self.context.seen_tasks.append(task)
         self.method.before_task(self._ctx(task))
 
@@ -199,12 +207,13 @@ class SACAgent:
             q = self.critics[task](obs, action, detach_params=True)
         return (alpha * log_prob - torch.minimum(q[0], q[1])).mean(), log_prob
 
-    def actor_loss(self, task: int, batch: Batch) -> Tensor:
-        """alpha log pi - min Q on ``batch`` with ``task``'s head and (frozen) critic.
+    def actor_loss(self, task: int, batch: Batch, entropy: bool = True) -> Tensor:
+        """alpha log pi - min Q on ``batch`` with ``task``'s head and (frozen) critic; without
+        ``entropy``, - min Q alone (the paper authors' reference loss of GEM and A-GEM).
 
         For methods that need one task's loss (GEM, A-GEM); gradients reach the actor only.
         """
-        return self._actor_loss(task, batch.obs, self._alpha_value(task))[0]
+        return self._actor_loss(task, batch.obs, self._alpha_value(task) if entropy else 0.0)[0]
 
     def past_actor_loss(self, tasks: Sequence[int], obs: Tensor, noise: Tensor | None = None
                         ) -> Tensor:

@@ -9,6 +9,8 @@ from typing import Any
 
 ALPHA_MODES = ("fixed", "auto")
 PRECISIONS = ("fp32", "bf16")
+OMITTED_AT_DEFAULT = frozenset({"single_head", "reset_optimizer", "critic_regularisation"})
+"""Options that ``to_dict`` stores only when set, keeping older protocols' hashes."""
 
 
 @dataclass(frozen=True)
@@ -57,6 +59,17 @@ class SACConfig:
     """Torch device: "cpu", or "cuda"/"cuda:N" when asked for and available."""
     precision: str = "fp32"
     """"fp32", or "bf16" to run the network forward passes under bfloat16 autocast."""
+    # Continual World's ablations (Wołczyk et al. 2021, Sec. 5). Stored only when set (see
+    # ``to_dict``), so protocols and checkpoints made before they existed keep their hash.
+    single_head: bool = False
+    """One head shared by every task (the task-agnostic setting) instead of one per task."""
+    reset_optimizer: bool = False
+    """Start a fresh actor Adam (no moments) when each new task begins; False keeps one
+    Adam for the whole run, as before."""
+    critic_regularisation: bool = False
+    """Also apply the method to the critic. Every task here has its own critic, trained only
+    on that task, so no critic is shared and none can be forgotten: True is refused with an
+    error rather than silently doing nothing."""
 
     def __post_init__(self) -> None:
         # JSON round-trips tuples as lists; normalise so equality and hashing still hold.
@@ -89,6 +102,14 @@ class SACConfig:
             ),
             ("device", _device(self.device), '"cpu", "cuda" or "cuda:N"'),
             ("precision", self.precision in PRECISIONS, f"one of {PRECISIONS}"),
+            ("single_head", isinstance(self.single_head, bool), "a bool"),
+            ("reset_optimizer", isinstance(self.reset_optimizer, bool), "a bool"),
+            (
+                "critic_regularisation",
+                self.critic_regularisation is False,
+                "False: each task has its own critic, trained only on that task, so there is "
+                "no shared critic to regularise (Continual World's ablation needs one)",
+            ),
         ]
         for name, ok, valid in checks:
             if not ok:
@@ -97,10 +118,15 @@ class SACConfig:
                 )
 
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-able dict (tuples become lists) for storing the config next to results."""
+        """A JSON-able dict (tuples become lists) for storing the config next to results.
+
+        Fields added after the first stored protocols (``OMITTED_AT_DEFAULT``) appear only
+        when they differ from their default, so a default config hashes as it always did.
+        """
         return {
             f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
             for f in dataclasses.fields(self)
+            if not (f.name in OMITTED_AT_DEFAULT and getattr(self, f.name) == f.default)
         }
 
     @classmethod

@@ -17,8 +17,9 @@ from lrlbench.sac.replay import Batch
 if TYPE_CHECKING:
     from lrlbench.sac.agent import SACAgent
 
-HOOKS = ("actor_batch", "loss_terms", "transform_grads", "after_update")
-"""Per-update hooks; the agent calls only those a subclass overrides."""
+HOOKS = ("actor_batch", "loss_terms", "transform_grads", "after_update", "exploration_task")
+"""Per-update hooks and the per-step ``exploration_task``; the agent calls only those a
+subclass overrides."""
 
 
 @dataclass(slots=True)
@@ -53,6 +54,8 @@ class Method:
        loss) -> ``loss_terms`` (added to the actor loss) -> actor backward ->
        ``transform_grads`` (before the actor optimiser step) -> actor step ->
        ``after_update``.
+    During a task's uniform-random phase (``SACConfig.random_steps``), ``exploration_task``
+    may name a task whose head's stochastic policy acts instead (ClonEx's exploration).
     4. ``after_task(ctx)`` at the task's last step.
     5. ``state_dict`` / ``load_state_dict`` whenever the engine is checkpointed / restored.
 
@@ -96,6 +99,11 @@ class Method:
 
     def after_update(self, ctx: TaskContext) -> None:
         """Called after each actor optimiser step."""
+
+    def exploration_task(self, ctx: TaskContext) -> int | None:
+        """During ``ctx.task``'s uniform-random phase, the task whose head explores (its
+        stochastic policy), or None for uniform actions; called once per environment step."""
+        return None
 
     def after_task(self, ctx: TaskContext) -> None:
         """Called at the task's last step (e.g. to compute a Fisher or store anchors)."""

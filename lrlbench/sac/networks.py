@@ -34,6 +34,8 @@ class ActorSpec:
     trunk_out: int
     log_std_min: float
     log_std_max: float
+    single_head: bool = False
+    """One head module shared by every task (``SACConfig.single_head``)."""
 
     @classmethod
     def from_config(
@@ -48,6 +50,7 @@ class ActorSpec:
             trunk_out=config.trunk_out,
             log_std_min=config.log_std_min,
             log_std_max=config.log_std_max,
+            single_head=config.single_head,
         )
 
 
@@ -84,16 +87,22 @@ class Actor(nn.Module):
     18-wide one). Heads live in a ModuleList so other tasks' heads keep ``grad=None`` and Adam
     skips them (a stacked parameter would get zero grads that Adam's momentum still acts on).
     A method may pass its own ``trunk`` (any module mapping obs to ``spec.trunk_out``
-    features) or subclass this to change what the heads read.
+    features) or subclass this to change what the heads read. With ``spec.single_head``
+    every entry of ``heads`` is the same module (``parameters()`` lists it once), so code
+    that indexes ``heads[task]`` works unchanged in the task-agnostic setting.
     """
 
     def __init__(self, spec: ActorSpec, trunk: nn.Module | None = None) -> None:
         super().__init__()
         self.spec = spec
         self.trunk = build_trunk(spec) if trunk is None else trunk
-        self.heads = nn.ModuleList(
-            nn.Linear(spec.trunk_out, 2 * spec.act_dim) for _ in range(spec.num_tasks)
-        )
+        if spec.single_head:
+            shared = nn.Linear(spec.trunk_out, 2 * spec.act_dim)
+            self.heads = nn.ModuleList(shared for _ in range(spec.num_tasks))
+        else:
+            self.heads = nn.ModuleList(
+                nn.Linear(spec.trunk_out, 2 * spec.act_dim) for _ in range(spec.num_tasks)
+            )
 
     def features(self, obs: Tensor, task: int) -> Tensor:
         """What ``task``'s head reads: the shared trunk's output. Methods that give each task

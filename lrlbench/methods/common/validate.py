@@ -40,6 +40,9 @@ FRACTION = Rule(lambda v: is_number(v) and 0 <= v <= 1, "in [0, 1]")
 BOOL = Rule(lambda v: isinstance(v, bool), "a bool")
 MEMORY_CAP = Rule(lambda v: v is None or (is_number(v) and v > 0), "> 0 or None")
 """A ``memory_cap_mb``: None (no cap) or a positive number of MiB."""
+REFERENCE = Rule(lambda v: v in ("memory", "buffer"), 'one of "memory", "buffer"')
+"""Where GEM's and A-GEM's past-task rows come from: the episodic memories (the papers) or
+fresh rows of the full past replay buffers every update (the paper authors' code)."""
 
 
 def optional(rule: Rule) -> Rule:

@@ -1,0 +1,310 @@
+"""Issue 15's reports on synthetic databases whose every number is computed by hand: reference
+runs (the learning table and Continual World's FT), the multitask upper bound, P_best, the
+comparison against the paper and against a second database, narrow terminals, and exports."""
+
+from __future__ import annotations
+
+import csv
+import os
+import sqlite3
+import subprocess
+import sys
+from collections.abc import Sequence
+from datetime import UTC, datetime
+from io import StringIO
+from pathlib import Path
+
+import numpy as np
+import pytest
+import typer
+from rich.console import Console
+from typer.testing import CliRunner
+
+from lrlbench.cli.common import UserError
+from lrlbench.cli.export import export
+from lrlbench.cli.report import report
+from lrlbench.db import EvalRow, JobSpec, Provenance, Store, TrainRow
+from lrlbench.report.compare import against_paper, split_against
+from lrlbench.report.frames import load_results
+from lrlbench.report.learning import learning_table
+from lrlbench.report.tables import forgetting_table, method_table, rich_table
+from lrlbench.report.transfer import forward_transfer
+
+PROV = Provenance("0" * 40, False, {"lrlbench": "test"}, "testhost")
+S = 100  # steps per task; one periodic evaluation halfway through each task
+PROTOCOL = {"sac": {"steps_per_task": S}, "eval_every": 50}
+ORDER = ("T0", "T1")
+
+
+def add(store: Store, exp: int, method: str, order_id: str, order: Sequence[str], seed: int,
+        points: Sequence[tuple[str, int, int, Sequence[float]]], log: bool = False) -> None:
+    """A done job with these (kind, i, step, returns) evaluations; success = return ≥ 900."""
+    store.add_jobs(exp, [JobSpec(method, order_id, tuple(order), seed)])
+    job = store.claim_job(exp, "w", 60.0)
+    rows = [EvalRow(kind, i, j, order[j], step, float(r), 1.0, float(r >= 900), 5)
+            for kind, i, step, returns in points for j, r in enumerate(returns)]
+    assert store.write_evaluations(job.id, job.attempt, rows)
+    if log:
+        store.write_train_log(job.id, job.attempt, [TrainRow(10, 0, {"loss": 1.5}),
+                                                    TrainRow(20, 0, {"loss": 0.5})])
+    if method != "multitask":  # finish_job wants K × K finals; the runner's multitask (one row
+        assert store.finish_job(job.id, job.attempt)  # of K) is marked done below, as it will be
+
+
+def curve(a: float, b: float, c: float) -> list[tuple[str, int, int, list[float]]]:
+    """A reference run: initial a, halfway b, final c."""
+    return [("initial", -1, 0, [a]), ("periodic", 0, S // 2, [b]), ("final", 0, S, [c])]
+
+
+def lifelong(b: Sequence[float], half0: Sequence[float], p0: Sequence[float],
+             half1: Sequence[float], p1: Sequence[float]) -> list:
+    return [("initial", -1, 0, b), ("periodic", 0, S // 2, half0), ("final", 0, S, p0),
+            ("periodic", 1, S + S // 2, half1), ("final", 1, 2 * S, p1)]
+
+
+def build(path: Path, *, shift: float = 0.0, protocol: dict | None = None) -> str:
+    url = f"sqlite:///{path}"
+    store = Store(url, clock=lambda: datetime(2025, 1, 1, tzinfo=UTC))
+    store.init_schema()
+    exp = store.get_or_create_experiment("exp", protocol or PROTOCOL, provenance=PROV)
+    # reference runs: T0 seed 0 reaches 900 at the end, seed 1 halfway; T1 halfway
+    add(store, exp, "reference", "T0", ("T0",), 0, curve(0, 500, 1000))
+    add(store, exp, "reference", "T0", ("T0",), 1, curve(0, 1000, 1000))
+    add(store, exp, "reference", "T1", ("T1",), 0, curve(0, 1000, 1000))
+    add(store, exp, "random", "forward", ORDER, 0,
+        lifelong([0, 0], [0, 0], [0, 0], [0, 0], [0, 0]))
+    add(store, exp, "sac", "forward", ORDER, 0,
+        lifelong([0, 0], [1000, 100], [1000, 200], [500, 600], [400 + shift, 1000 + shift]),
+        log=True)
+    for seed, extra in enumerate((0.0, 10.0, -10.0), start=1):  # three more sac, two l2
+        add(store, exp, "sac", "forward", ORDER, seed,
+            lifelong([0, 0], [0, 0], [800, 0], [0, 0], [400 + extra + shift, 1000 + shift]))
+    for seed in range(2):
+        add(store, exp, "l2", "forward", ORDER, seed,
+            lifelong([0, 0], [0, 0], [100, 0], [0, 0], [50, 50]))
+    add(store, exp, "multitask", "forward", ORDER, 0,
+        [("initial", -1, 0, [0, 0]), ("periodic", 0, 50, [300, 300]),
+         ("final", 0, 2 * S, [800, 600])])
+    store.close()
+    with sqlite3.connect(path) as conn:
+        conn.execute("UPDATE jobs SET state = 'done' WHERE method = 'multitask'")
+    return url
+
+
+@pytest.fixture(scope="module")
+def url(tmp_path_factory: pytest.TempPathFactory) -> str:
+    return build(tmp_path_factory.mktemp("ref") / "runs.sqlite")
+
+
+@pytest.fixture(scope="module")
+def results(url: str):
+    return load_results(url)
+
+
+def test_learning_table_by_hand(results) -> None:
+    t = learning_table(results)
+    rows = {r["task"]: r for r in t.frame.to_dict("records")}
+    t0, t1 = rows["T0"], rows["T1"]
+    assert (t0["seeds"], t0["reached"], t0["first_step_mean"]) == (2, 2, 75.0)
+    assert t0["first_step_std"] == pytest.approx(50 / 2 ** .5)
+    assert (t0["best_mean"], t0["final_mean"], t0["success_mean"]) == (1000, 1000, 1)
+    assert (t1["seeds"], t1["first_step_mean"], t1["best_mean"]) == (1, 50.0, 1000)
+    assert np.isnan(t1["best_std"])
+    assert learning_table(results, 1001).frame.reached.tolist() == [0, 0]
+    assert t.cells()[0][:3] == ["T0", "0.1k ± 0.0k", "2/2"]
+
+
+def test_cw_forward_transfer_by_hand(results) -> None:
+    """low 0 (random), high 1000 (each task's reference best). Reference AUCs: T0 seeds
+    0, .5, 1 → .5 and 0, 1, 1 → .75, mean .625; T1 .75. sac seed 0: task 0 curve 0, 1, 1 → .75,
+    FT_0 = (.75 − .625)/.375 = 1/3; task 1 curve .2, .6, 1 → .6, FT_1 = (.6 − .75)/.25 = −.6."""
+    job = results.jobs.index[(results.jobs.method == "sac") & (results.jobs.seed == 0)]
+    transfer = forward_transfer(results, job.to_numpy())
+    assert transfer.ft[0] == pytest.approx((1 / 3 - 0.6) / 2)
+    assert "lack seed(s)" not in (transfer.note or "")
+    others = results.jobs.index[(results.jobs.method == "sac") & (results.jobs.seed > 0)]
+    assert "reference runs lack seed(s) 2, 3" in forward_transfer(results, others.to_numpy()).note
+    assert np.isfinite(forward_transfer(results, job.to_numpy(), "success").ft[0])
+
+
+def test_table_with_multitask_p_best_and_ft(results) -> None:
+    table = method_table(results, reps=200)
+    rows = {r["method"]: r for r in table.frame.to_dict("records")}
+    assert list(table.frame.method) == ["sac", "random", "multitask", "l2"]
+    mt = rows["multitask"]
+    assert (mt["category"], mt["P_final"], mt["P_best"], mt["runs"]) == ("upper bound", 700,
+                                                                         700, 1)
+    assert np.isnan(mt["BWT"]) and np.isnan(mt["FT"]) and mt["success"] == 0
+    sac = rows["sac"]
+    # P_final per run: 700, 700, 705, 695; seed 0's best point is after task 0 (600) or the
+    # end (700): 700; the others' best is the end
+    assert sac["P_final"] == pytest.approx(700) and sac["P_best"] == pytest.approx(700)
+    l2 = rows["l2"]
+    assert l2["P_best"] == pytest.approx(50) and l2["forgetting"] == pytest.approx(50)
+    assert table.has_ft and any("post hoc" in n for n in table.notes)
+    assert "reference" not in set(table.frame.method)
+    cw = method_table(results, ["l2"], forgetting_over="all", reps=10).frame.forgetting[0]
+    assert cw == pytest.approx(25)  # (100 − 50 + 0) / 2
+
+
+def test_per_task_forgetting_table(results) -> None:
+    frame = forgetting_table(results)
+    assert list(frame.columns) == ["T0", "T1", "mean"]
+    assert frame.loc["l2", "T0"] == 50 and np.isnan(frame.loc["l2", "T1"])
+    assert frame.loc["sac", "T0"] == pytest.approx((600 + 400 + 390 + 410) / 4)
+    assert "multitask" not in frame.index
+
+
+def test_against_paper_spearman(results) -> None:
+    c = against_paper(results)
+    rows = {r["method"]: r for r in c.frame.to_dict("records")}
+    assert rows["sac"]["paper_mean"] == -535.57 and rows["oracle"]["paper_std"] == 131.97
+    assert rows["oracle"]["runs"] == 0 and rows["multitask"]["paper_mean"] != rows[
+        "multitask"]["paper_mean"]  # NaN: not in the paper
+    # in both: sac 700, random 0, l2 50; paper: sac −535.57 > l2 −618.87 > random −810.43
+    assert "1.000 over 3 method(s) in both" in c.notes[0]
+    assert "CoRL" in c.notes[1] and "Yang" in c.notes[1]
+
+
+def test_against_another_database(url: str, tmp_path: Path) -> None:
+    shifted = build(tmp_path / "b.sqlite", shift=-100)  # sac 100 lower there, l2 the same
+    result = run_cli("--table", "--db", url, "--against", shifted, "--format", "csv")
+    assert result.exit_code == 0, result.output
+    rows = {r["method"]: r for r in csv.DictReader(StringIO(result.stdout))}
+    assert float(rows["sac"]["diff"]) == pytest.approx(100) and rows["sac"]["differs"] == "True"
+    assert float(rows["l2"]["diff"]) == 0 and rows["l2"]["differs"] == "False"
+    assert rows["multitask"]["low"] == ""  # one run on each side: no interval
+    other = build(tmp_path / "c.sqlite", protocol={**PROTOCOL, "eval_every": 25})
+    message = user_error(run_cli("--table", "--db", url, "--against", f"{other}:exp"))
+    assert "different protocols" in message and message.endswith("differ: eval_every")
+    newer = tmp_path / "d.sqlite"
+    build(newer)
+    with sqlite3.connect(newer) as conn:
+        conn.execute("UPDATE meta SET value = '99' WHERE key = 'schema_version'")
+    assert "newer lrlbench" in user_error(run_cli("--table", "--db", url, "--against",
+                                                  f"sqlite:///{newer}"))
+
+
+def test_split_against() -> None:
+    assert split_against("sqlite:///a/runs.sqlite:exp") == ("sqlite:///a/runs.sqlite", "exp")
+    assert split_against("sqlite:///a/runs.sqlite") == ("sqlite:///a/runs.sqlite", None)
+    assert split_against("postgresql://u:p@h:5432/db") == ("postgresql://u:p@h:5432/db", None)
+    assert split_against("postgresql://u:p@h:5432/db:e1") == ("postgresql://u:p@h:5432/db",
+                                                              "e1")
+    assert split_against("runs.sqlite:exp") == ("runs.sqlite", "exp")
+
+
+def test_learning_cli_and_figure(url: str, tmp_path: Path) -> None:
+    result = run_cli("--learning", "--db", url, "--format", "md")
+    assert result.exit_code == 0 and "| T0 | 0.1k ± 0.0k | 2/2 |" in result.stdout
+    out = tmp_path / "learning.png"
+    result = run_cli("--fig", "learning", "--db", url, "--out", str(out))
+    assert result.exit_code == 0, result.output
+    assert "the learning curves, 2 panel(s)" in " ".join(result.stdout.split())
+
+
+def test_table_fits_80_columns_without_cutting_names(results) -> None:
+    buffer = StringIO()
+    Console(file=buffer, width=80, color_system=None).print(rich_table(method_table(
+        results, reps=10), 80))
+    text = buffer.getvalue()
+    assert max(len(line) for line in text.splitlines()) <= 80
+    assert "…" not in text and "multitask" in text and "upper bound" in text
+    assert "left out to fit 80 columns: IQM [95 % CI]" in " ".join(text.split())
+
+
+def test_cli_in_a_pipe_at_80_columns(url: str) -> None:
+    done = subprocess.run([sys.executable, "-m", "lrlbench", "report", "--table", "--db", url],
+                          capture_output=True, text=True, env=os.environ | {"COLUMNS": "80"},
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert max(len(line) for line in done.stdout.splitlines()) <= 80 and "…" not in done.stdout
+    assert "left out to fit 80 columns" in " ".join(done.stdout.split())
+
+
+# -- exports ------------------------------------------------------------------------------------
+
+app = typer.Typer()
+app.command("report")(report)
+app.command("export")(export)
+
+
+def run_cli(*args: str):
+    return CliRunner().invoke(app, ["report", *args])
+
+
+def run_export(*args: str):
+    return CliRunner().invoke(app, ["export", *args])
+
+
+def user_error(result) -> str:
+    assert isinstance(result.exception, UserError), result.output
+    return str(result.exception)
+
+
+N_JOBS, SAC0 = 10, "job-5-sac-forward-s0"
+
+
+def test_export_csv_read_back_and_idempotent(url: str, tmp_path: Path) -> None:
+    for _ in range(2):
+        result = run_export("--to", "csv", str(tmp_path), "--db", url)
+        assert result.exit_code == 0, result.output
+    with (tmp_path / "exp" / "scalars.csv").open() as f:
+        scalars = list(csv.DictReader(f))
+    sac = {(r["tag"], int(r["step"])): float(r["value"]) for r in scalars if r["job_id"] == "5"}
+    assert sac[("eval/T1/return", 100)] == 200 and sac[("eval/T1/return", 150)] == 600
+    assert sac[("eval/T0/success", 100)] == 1 and sac[("train/loss", 20)] == 0.5
+    assert len(scalars) == len({(r["job_id"], r["tag"], r["step"]) for r in scalars})
+    with (tmp_path / "exp" / "params.csv").open() as f:
+        params = {(r["job_id"], r["key"]): r["value"] for r in csv.DictReader(f)}
+    assert params[("5", "sac.steps_per_task")] == "100" and params[("5", "job.seed")] == "0"
+    assert params[("11", "job.method")] == "multitask"
+
+
+def test_export_tensorboard_read_back(url: str, tmp_path: Path) -> None:
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    for _ in range(2):
+        assert run_export("--to", "tensorboard", str(tmp_path), "--db", url).exit_code == 0
+    runs = sorted(p.name for p in (tmp_path / "exp").iterdir())
+    assert len(runs) == N_JOBS + 1 and SAC0 in runs
+    acc = EventAccumulator(str(tmp_path / "exp" / SAC0), size_guidance={"scalars": 0})
+    acc.Reload()
+    t1 = [(e.step, e.value) for e in acc.Scalars("eval/T1/return")]
+    assert t1 == [(0, 0), (50, 100), (100, 200), (150, 600), (200, 1000)]  # once each
+    assert [(e.step, e.value) for e in acc.Scalars("train/loss")] == [(10, 1.5), (20, 0.5)]
+    config = acc.Tensors("config")[0].tensor_proto.string_val[0].decode()
+    assert '"job.method": "sac"' in config and '"sac.steps_per_task": "100"' in config
+
+
+def test_export_mlflow_read_back(url: str, tmp_path: Path) -> None:
+    pytest.importorskip("mlflow")
+    from mlflow.tracking import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    for _ in range(2):
+        result = run_export("--to", "mlflow", uri, "--db", url)
+        assert result.exit_code == 0, result.output
+    client = MlflowClient(tracking_uri=uri)
+    exp = client.get_experiment_by_name("lrlbench/exp")
+    runs = client.search_runs([exp.experiment_id])
+    assert len(runs) == N_JOBS + 1
+    sac = next(r for r in runs if r.info.run_name == SAC0)
+    assert sac.data.params["job.seed"] == "0" and sac.data.params["eval_every"] == "50"
+    history = client.get_metric_history(sac.info.run_id, "eval/T1/return")
+    assert sorted((m.step, m.value) for m in history) == [(0, 0), (50, 100), (100, 200),
+                                                          (150, 600), (200, 1000)]
+
+
+def test_export_missing_extra_names_the_install(url: str, tmp_path: Path,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    for name in [m for m in sys.modules if m.split(".")[0] in ("tensorboard", "mlflow")]:
+        monkeypatch.setitem(sys.modules, name, None)  # every import of them now fails
+    monkeypatch.setitem(sys.modules, "tensorboard", None)
+    monkeypatch.setitem(sys.modules, "mlflow", None)
+    assert user_error(run_export("--to", "tensorboard", str(tmp_path), "--db", url)) == (
+        "--to tensorboard needs the tensorboard extra: pip install 'lrlbench[tensorboard]'")
+    assert "pip install 'lrlbench[mlflow]'" in user_error(
+        run_export("--to", "mlflow", "sqlite:///x.db", "--db", url))
+    assert "unknown --to 'wandb'" in user_error(run_export("--to", "wandb", "x", "--db", url))
