@@ -523,3 +523,28 @@ def test_config_defaults_follow_the_paper_and_round_trip_through_json() -> None:
 if __name__ == "__main__":
     if sys.argv[1] == "resume":
         _resume(sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5]))
+
+
+def test_xavier_initialisation_is_the_authors_and_leaves_a_methods_own_actor_alone() -> None:
+    """`sac.init=xavier`: Xavier-uniform bounds on the default actor (heads as their mean and
+    log-std halves) and on every critic layer, seeded like the default; CLOS keeps its
+    orthonormal trunk."""
+    import math
+
+    from lrlbench.methods.registry import get
+
+    config = SACConfig(init="xavier")
+    agent = SACAgent(21, 9, 2, config, seed=0)
+    first = agent.actor.trunk[0].weight
+    assert first.abs().max() <= math.sqrt(6 / (21 + first.shape[0]))
+    assert first.abs().max() > 0.9 * math.sqrt(6 / (21 + first.shape[0]))  # fills its range
+    head = agent.actor.heads[0].weight
+    assert head.abs().max() <= math.sqrt(6 / (head.shape[1] + 9))
+    for w in agent.critics[1].weights:
+        assert w.abs().max() <= math.sqrt(6 / (w.shape[1] + w.shape[2]))
+    again = SACAgent(21, 9, 2, config, seed=0)
+    assert torch.equal(again.actor.trunk[0].weight, first)  # deterministic from the seed
+    clos = SACAgent(21, 9, 2, config, seed=0, method=get("clos").build())
+    w = clos.actor.trunk[0].weight
+    torch.testing.assert_close(w.T @ w, torch.eye(w.shape[1]), atol=1e-5, rtol=0)
+    assert "init" not in SACConfig().to_dict()  # the default keeps older protocols' hashes

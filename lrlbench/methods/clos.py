@@ -28,6 +28,12 @@ neglected terms (~1e-9) are below fp32 resolution, and since E's first-order par
 skew they would move XᵀX only at higher order still. Every ``REORTHONORMALISE_EVERY``
 updates one Newton–Schulz step X ← X(3I − XᵀX)/2 removes the fp32 rounding that would
 otherwise random-walk XᵀX away from I over 80k updates (~2e-6 after 8k updates without it).
+
+``variant="authors"`` is the paper authors' code instead (yangfanthu/ll_orthog, sac.py lines
+198-200 and 260-310, model.py lines 13-15 and 420): Xavier-uniform initialisation (not
+orthonormal); during the first task plain Adam on every actor parameter; from the second task
+on, Adam on the heads only and, per trunk weight W with gradient G, one Cayley SGD step
+(``authors_cayley_step``) with step size min(lr, 1/‖A‖₁), ‖·‖₁ the entrywise sum of |A_ij|.
 """
 
 from __future__ import annotations
@@ -38,7 +44,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from lrlbench.methods.common import ReplayConfig, ReplayMethod
+from lrlbench.methods.common import ReplayConfig, ReplayMethod, check_options, one_of
 from lrlbench.methods.registry import register
 from lrlbench.sac.hooks import TaskContext
 from lrlbench.sac.networks import Actor, ActorSpec
@@ -56,9 +62,10 @@ def random_orthogonal(n: int) -> Tensor:
 
 
 class SubspaceActor(Actor):
-    """Orthonormal bias-free trunk; head t reads the features projected onto span(U_t)."""
+    """Orthonormal bias-free trunk (``init="xavier"``: the authors' Xavier-uniform trunk and
+    heads); head t reads the features projected onto span(U_t)."""
 
-    def __init__(self, spec: ActorSpec) -> None:
+    def __init__(self, spec: ActorSpec, init: str = "orthogonal") -> None:
         super().__init__(spec)
         rank = spec.trunk_out // spec.num_tasks
         if rank == 0:
@@ -68,7 +75,15 @@ class SubspaceActor(Actor):
             )
         for layer in self.trunk:
             if isinstance(layer, nn.Linear):
-                nn.init.orthogonal_(layer.weight)
+                if init == "xavier":
+                    nn.init.xavier_uniform_(layer.weight)
+                else:
+                    nn.init.orthogonal_(layer.weight)
+        if init == "xavier":  # the authors' mean and log-std heads are two Linear(F, act)
+            with torch.no_grad():
+                for head in dict.fromkeys(self.heads):
+                    for half in head.weight.chunk(2):
+                        nn.init.xavier_uniform_(half)
         basis = random_orthogonal(spec.trunk_out)[:, : rank * spec.num_tasks]
         # bases[t] = U_t, columns t·r … (t+1)·r − 1 of the orthogonal matrix.
         self.register_buffer("bases", basis.view(spec.trunk_out, spec.num_tasks, rank)
@@ -111,6 +126,18 @@ def cayley_retraction(x: Tensor, d: Tensor) -> Tensor:
     return torch.addmm(x + t, torch.add(t, x, alpha=2.0), f)
 
 
+def authors_cayley_step(w: Tensor, g: Tensor, lr: float) -> Tensor:
+    """The authors' Cayley SGD step of W (out × in) along its gradient G (sac.py lines
+    289-297): A = GWᵀ − WGᵀ, τ = min(lr, 1/(‖A‖₁ + 1e-8)), and two fixed-point iterations of
+    Y = W − (τ/2) A (W + Y) from Y₀ = W − τAW. Preserves WᵀW (to second order in τ)."""
+    a = g @ w.T - w @ g.T
+    tau = min(lr, 1.0 / (float(a.abs().sum()) + 1e-8))
+    y = w - tau * (a @ w)
+    for _ in range(2):
+        y = w - 0.5 * tau * (a @ (w + y))
+    return y
+
+
 def newton_schulz(x: Tensor) -> Tensor:
     """One Newton–Schulz step towards the nearest orthonormal-column matrix, X(3I − XᵀX)/2."""
     gram = x.T @ x
@@ -121,6 +148,16 @@ def newton_schulz(x: Tensor) -> Tensor:
 class CLOSConfig(ReplayConfig):
     """Options of ORTHOG-SUBSPACE: its replay's, as ER's (the subspace rank is
     trunk_out // num_tasks, as in the paper's equal split of the feature space)."""
+
+    variant: str = "paper"
+    """"paper": orthonormal init and the exact Cayley retraction of Adam's step for every
+    task. "authors": Xavier init, plain Adam for the first task, then Adam on the heads and
+    the authors' Cayley SGD on the trunk (the module doc). With it the authors also replay
+    as ``replay="authors"`` (set both, as the paper-code preset does)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_options(self, variant=one_of("paper", "authors"))
 
 
 @register("clos", config=CLOSConfig, category="gradient")
@@ -134,12 +171,17 @@ class OrthogSubspace(ReplayMethod):
         self.actor: SubspaceActor | None = None
         self._weights: list[Tensor] = []
         self._before: list[Tensor] = []
+        self._grads: list[Tensor] = []
 
     def build_actor(self, spec: ActorSpec) -> Actor:
-        self.actor = SubspaceActor(spec)
+        self.actor = SubspaceActor(spec, "xavier" if self.config.variant == "authors"
+                                   else "orthogonal")
         return self.actor
 
     def transform_grads(self, params: list[Tensor], ctx: TaskContext) -> None:
+        if self.config.variant == "authors":
+            self._take_trunk_grads(ctx)
+            return
         # Keep X before Adam's step: the step D is read off as (after − before).
         if not self._weights:
             self._weights = self._actor().stiefel_weights()
@@ -147,8 +189,26 @@ class OrthogSubspace(ReplayMethod):
         else:
             torch._foreach_copy_(self._before, self._weights)
 
+    def _take_trunk_grads(self, ctx: TaskContext) -> None:
+        """Authors' variant after the first task: move the trunk's gradients out of Adam's
+        reach (a None grad is skipped), for the Cayley SGD step after it."""
+        self._weights, self._grads = [], []
+        if ctx.task == ctx.seen_tasks[0]:
+            return
+        for layer in self._actor().trunk:
+            if isinstance(layer, nn.Linear) and layer.weight.grad is not None:
+                self._weights.append(layer.weight)
+                self._grads.append(layer.weight.grad)
+                layer.weight.grad = None
+
     @torch.no_grad()
     def after_update(self, ctx: TaskContext) -> None:
+        if self.config.variant == "authors":
+            lr = ctx.agent.config.actor_lr
+            for w, g in zip(self._weights, self._grads, strict=True):
+                w.copy_(authors_cayley_step(w, g, lr))
+            self._weights, self._grads = [], []
+            return
         steps = torch._foreach_sub(self._weights, self._before)
         clean_up = (ctx.agent.num_updates + 1) % REORTHONORMALISE_EVERY == 0
         for w, x, d in zip(self._weights, self._before, steps, strict=True):

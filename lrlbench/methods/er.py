@@ -11,7 +11,8 @@ past tasks (stratified, ⌈B/K⌉ rows each, as A-GEM here), the expectation of 
 draw from the union of equal-sized memories. All past tasks go through one trunk pass, one
 batched head matmul and one batched pass of their stacked critics, whatever K is
 (``SACAgent.past_actor_loss``); the replay itself is ``common.ReplayMethod``, which CLOS
-shares.
+shares. ``replay="authors"`` is the paper authors' scheme instead (``ReplayConfig.replay``):
+one task per update from {0..t}, current included, full buffer, − min Q.
 """
 
 from __future__ import annotations

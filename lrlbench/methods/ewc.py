@@ -13,6 +13,12 @@ Per-sample squared gradients are computed exactly without a Jacobian per sample:
 layer z = Wx, ∂y/∂W_oi = (∂y/∂z_o) x_i, so Σ_a w_a (∂y_a/∂W_oi)² = (Σ_a w_a (∂y_a/∂z_o)²) x_i².
 One forward records each layer's (x, z); one backward, batched over the 2·|A| outputs with
 ``is_grads_batched`` (cotangent √w_a e_a), gives every ∂y_a/∂z for every sample.
+
+``penalty="authors"`` is the paper authors' first-order form instead (yangfanthu/ll_orthog,
+ewc.py lines 118-144 and 151), with no Fisher: every update, for each past task k,
+g_k = ∂L_k/∂W on ``batch_size`` fresh rows of k's full buffer, L_k = mean − min Q^k through
+k's head and critic, W the first trunk layer's weight, and the term λ Σ_k Σ_i g_k,i (W_i − W*_k,i)
+with g_k held constant (so its gradient is λ Σ_k g_k).
 """
 
 from __future__ import annotations
@@ -33,7 +39,9 @@ from lrlbench.methods.common import (
     QuadraticPenalty,
     check_options,
     check_taps,
+    first_layer_weight,
     nbytes,
+    one_of,
     tap_linears,
     trunk_linears,
     trunk_snapshot,
@@ -41,6 +49,7 @@ from lrlbench.methods.common import (
 from lrlbench.methods.registry import register
 from lrlbench.sac.hooks import TaskContext
 from lrlbench.sac.networks import Actor
+from lrlbench.sac.replay import Batch
 
 FISHER_CHUNK = 64
 """Samples per backward when estimating the Fisher: bounds the (samples, out, in) per-sample
@@ -105,11 +114,18 @@ class EWCConfig:
     memory_cap_mb: float | None = None
     """Cap in MiB on the anchors, Fishers and their merged form; None: no cap. A run whose
     state would not fit fails when its first task begins."""
+    penalty: str = "fisher"
+    """"fisher": the above, whole trunk. "authors": the first-order form on the first layer
+    (the module doc); ``reg_coef`` is then the authors' ``ewc_gamma`` (1e-2 there), no ½."""
 
     def __post_init__(self) -> None:
         check_options(self, reg_coef=NON_NEGATIVE, fisher_samples=POSITIVE_INT,
                       fisher_min=NON_NEGATIVE, variance_eps=NON_NEGATIVE, online=BOOL,
-                      online_decay=FRACTION, memory_cap_mb=MEMORY_CAP)
+                      online_decay=FRACTION, memory_cap_mb=MEMORY_CAP,
+                      penalty=one_of("fisher", "authors"))
+        if self.penalty == "authors" and self.online:
+            raise ValueError('EWCConfig.online = True is invalid with penalty = "authors"; '
+                             "the authors keep one anchor per past task")
 
 
 @register("ewc", config=EWCConfig, category="regularisation")
@@ -130,6 +146,10 @@ class EWC(QuadraticPenalty):
 
     def after_task(self, ctx: TaskContext) -> None:
         cfg, agent = self.config, ctx.agent
+        if cfg.penalty == "authors":
+            self.anchors.append([first_layer_weight(agent.actor).detach().clone()])
+            self.tasks.append(ctx.task)
+            return
         obs = agent.buffers[ctx.task].sample(cfg.fisher_samples, agent.generator).obs
         obs = obs.to(next(agent.actor.trunk.parameters()).dtype)
         fisher = diagonal_fisher(agent.actor, ctx.task, obs, cfg.variance_eps, cfg.fisher_min)
@@ -144,6 +164,24 @@ class EWC(QuadraticPenalty):
             self.fishers.append(fisher)
         self.tasks.append(ctx.task)
         self._changed()
+
+    def loss_terms(self, actor: Actor, batch: Batch, ctx: TaskContext) -> dict[str, Tensor]:
+        if self.config.penalty != "authors":
+            return super().loss_terms(actor, batch, ctx)
+        if not self.anchors:
+            return {}
+        agent, weight = ctx.agent, first_layer_weight(actor)
+        total = weight.new_zeros(())
+        for task, (anchor,) in zip(self.tasks, self.anchors, strict=True):
+            rows = agent.buffers[task].sample(agent.config.batch_size, agent.generator)
+            (grad,) = torch.autograd.grad(agent.actor_loss(task, rows, entropy=False), weight)
+            total = total + (grad * (weight - anchor)).sum()
+        return {self.term_name: self.config.reg_coef * total}
+
+    def penalised_bytes(self, actor: Actor) -> int:
+        if self.config.penalty == "authors":
+            return nbytes([first_layer_weight(actor)])
+        return super().penalised_bytes(actor)
 
     def _merge(self, device: torch.device) -> Quadratic | None:
         if not self.anchors:
@@ -164,6 +202,8 @@ class EWC(QuadraticPenalty):
         return Quadratic(centres, roots, const)
 
     def _planned_bytes(self, trunk_bytes: int, num_tasks: int) -> int:
+        if self.config.penalty == "authors":
+            return trunk_bytes * num_tasks  # one first-layer anchor per task
         # Anchors and Fishers (one pair online, one per task offline), plus centres and roots.
         return trunk_bytes * (4 if self.config.online else 2 * num_tasks + 2)
 
@@ -173,6 +213,8 @@ class EWC(QuadraticPenalty):
             if self.tasks:
                 kept[self.tasks[-1]] = nbytes(self.anchors[0]) + nbytes(self.fishers[0])
             return kept
+        if self.config.penalty == "authors":
+            return {t: nbytes(a) for t, a in zip(self.tasks, self.anchors, strict=True)}
         return {t: nbytes(a) + nbytes(f)
                 for t, a, f in zip(self.tasks, self.anchors, self.fishers, strict=True)}
 

@@ -15,7 +15,14 @@ from torch import Tensor
 
 from lrlbench.sac.config import SACConfig
 from lrlbench.sac.hooks import Method, TaskContext, overridden_hooks
-from lrlbench.sac.networks import Actor, ActorSpec, StackedTwinQ, TwinQ, squashed_gaussian
+from lrlbench.sac.networks import (
+    Actor,
+    ActorSpec,
+    StackedTwinQ,
+    TwinQ,
+    squashed_gaussian,
+    xavier_init,
+)
 from lrlbench.sac.replay import Batch, ReplayBuffer
 
 CHECKPOINT_FORMAT = 1
@@ -61,6 +68,8 @@ class SACAgent:
                 TwinQ(obs_dim, act_dim, config.critic_hidden).to(self.device)
                 for _ in range(num_tasks)
             ]
+            if config.init == "xavier":
+                xavier_init(self.actor if actor is None else None, self.critics)
         self.critic_targets = [copy.deepcopy(c).requires_grad_(False) for c in self.critics]
         self.actor_optimizer = _adam(self.actor.parameters(), config.actor_lr)
         self.critic_optimizers = [_adam(c.parameters(), config.critic_lr) for c in self.critics]

@@ -9,7 +9,9 @@ from typing import Any
 
 ALPHA_MODES = ("fixed", "auto")
 PRECISIONS = ("fp32", "bf16")
-OMITTED_AT_DEFAULT = frozenset({"single_head", "reset_optimizer", "critic_regularisation"})
+INITS = ("default", "xavier")
+OMITTED_AT_DEFAULT = frozenset({"single_head", "reset_optimizer", "critic_regularisation",
+                                "init"})
 """Options that ``to_dict`` stores only when set, keeping older protocols' hashes."""
 
 
@@ -59,6 +61,11 @@ class SACConfig:
     """Torch device: "cpu", or "cuda"/"cuda:N" when asked for and available."""
     precision: str = "fp32"
     """"fp32", or "bf16" to run the network forward passes under bfloat16 autocast."""
+    init: str = "default"
+    """Weight initialisation of the default actor and the critics: "default" (PyTorch's,
+    uniform in ±1/sqrt(fan_in)) or "xavier" (Xavier-uniform weights, gain 1, biases as PyTorch
+    sets them: the paper authors' code, yangfanthu/ll_orthog model.py lines 13-15). A method's
+    own actor (Oracle, CLOS, APD, PackNet) keeps its own initialisation."""
     # Continual World's ablations (Wołczyk et al. 2021, Sec. 5). Stored only when set (see
     # ``to_dict``), so protocols and checkpoints made before they existed keep their hash.
     single_head: bool = False
@@ -102,6 +109,7 @@ class SACConfig:
             ),
             ("device", _device(self.device), '"cpu", "cuda" or "cuda:N"'),
             ("precision", self.precision in PRECISIONS, f"one of {PRECISIONS}"),
+            ("init", self.init in INITS, f"one of {INITS}"),
             ("single_head", isinstance(self.single_head, bool), "a bool"),
             ("reset_optimizer", isinstance(self.reset_optimizer, bool), "a bool"),
             (

@@ -238,3 +238,24 @@ class StackedTwinQ:
         x = x.unsqueeze(1).expand(-1, 2, -1, -1).reshape(2 * k, m, -1)
         q = twin_mlp(x, self.weights, self.biases).view(k, 2, m)
         return torch.minimum(q[:, 0], q[:, 1])
+
+
+def xavier_init(actor: Actor | None, critics: Sequence[TwinQ]) -> None:
+    """Xavier-uniform weights (gain 1) as the paper authors initialise every ``nn.Linear``:
+    the actor's trunk layers (None: an actor of a method's own, left alone), each head's mean
+    and log-std halves as the two ``Linear(F, act)`` they are there, and each of the twin
+    critics' layers; biases are left as they are."""
+    with torch.no_grad():
+        for critic in critics:
+            for weight in critic.weights:
+                _, fan_in, fan_out = weight.shape
+                bound = math.sqrt(6.0 / (fan_in + fan_out))
+                weight.uniform_(-bound, bound)
+        if actor is None:
+            return
+        for layer in actor.trunk:
+            if isinstance(layer, nn.Linear):
+                nn.init.xavier_uniform_(layer.weight)
+        for head in dict.fromkeys(actor.heads):  # one module when the head is shared
+            for half in head.weight.chunk(2):
+                nn.init.xavier_uniform_(half)

@@ -13,7 +13,13 @@ from lrlbench.methods.common.memory import (
     ReplayMethod,
     StackedObs,
 )
-from lrlbench.methods.common.penalty import Quadratic, QuadraticPenalty, nbytes, trunk_snapshot
+from lrlbench.methods.common.penalty import (
+    Quadratic,
+    QuadraticPenalty,
+    first_layer_weight,
+    nbytes,
+    trunk_snapshot,
+)
 from lrlbench.methods.common.trunk import check_taps, flat, tap_linears, trunk_linears
 from lrlbench.methods.common.validate import (
     BOOL,
@@ -28,6 +34,7 @@ from lrlbench.methods.common.validate import (
     check_options,
     is_int,
     is_number,
+    one_of,
     optional,
 )
 
@@ -50,10 +57,12 @@ __all__ = [
     "cap_bytes",
     "check_options",
     "check_taps",
+    "first_layer_weight",
     "flat",
     "is_int",
     "is_number",
     "nbytes",
+    "one_of",
     "optional",
     "tap_linears",
     "trunk_linears",

@@ -17,7 +17,13 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from lrlbench.methods.common.validate import MEMORY_CAP, POSITIVE_INT, cap_bytes, check_options
+from lrlbench.methods.common.validate import (
+    MEMORY_CAP,
+    POSITIVE_INT,
+    cap_bytes,
+    check_options,
+    one_of,
+)
 from lrlbench.sac.hooks import Method, TaskContext
 from lrlbench.sac.networks import Actor
 from lrlbench.sac.replay import Batch, ReplayBuffer
@@ -174,10 +180,16 @@ class ReplayConfig:
     memory_cap_mb: float | None = None
     """Cap in MiB on all memories together; None: no cap. Memories shrink evenly (each stays
     a uniform subset) so the total never exceeds it."""
+    replay: str = "memory"
+    """"memory": the above. "authors": the paper authors' code (yangfanthu/ll_orthog, er.py
+    lines 113-133): from the second task on, each update draws ONE task uniformly from the
+    seen tasks {0..t}, the current one included, takes ``replay_batch_size`` rows of its full
+    replay buffer and adds − min Q through its head and critic (no entropy term), weight 1.
+    No episodic memory is kept."""
 
     def __post_init__(self) -> None:
         check_options(self, memory_per_task=POSITIVE_INT, replay_batch_size=POSITIVE_INT,
-                      memory_cap_mb=MEMORY_CAP)
+                      memory_cap_mb=MEMORY_CAP, replay=one_of("memory", "authors"))
 
 
 class ReplayMethod(EpisodicMemoryMethod):
@@ -186,8 +198,27 @@ class ReplayMethod(EpisodicMemoryMethod):
 
     config: ReplayConfig
 
+    def after_task(self, ctx: TaskContext) -> None:
+        if self.config.replay == "memory":  # the authors' replay reads the full buffers
+            super().after_task(ctx)
+
+    def replay_task(self, ctx: TaskContext) -> int | None:
+        """The authors' replayed task: uniform over the seen tasks (current included), from
+        the agent's numpy generator (no device sync); None during the first task."""
+        seen = ctx.seen_tasks
+        if len(seen) < 2:
+            return None
+        return seen[int(ctx.agent.np_rng.integers(len(seen)))]
+
     def replay_loss(self, ctx: TaskContext) -> Tensor | None:
-        """The replayed loss on a fresh batch, or None while no past task has a memory."""
+        """The replayed loss on a fresh batch, or None while there is nothing to replay."""
+        if self.config.replay == "authors":
+            task = self.replay_task(ctx)
+            if task is None:
+                return None
+            agent = ctx.agent
+            batch = agent.buffers[task].sample(self.config.replay_batch_size, agent.generator)
+            return agent.actor_loss(task, batch, entropy=False)
         past = self.past_tasks(ctx.task)
         if not past:
             return None

@@ -14,6 +14,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from lrlbench.methods.common.trunk import trunk_linears
 from lrlbench.methods.common.validate import MIB
 from lrlbench.sac.hooks import Method, TaskContext
 from lrlbench.sac.networks import Actor
@@ -83,13 +84,18 @@ class QuadraticPenalty(Method, ABC):
         """Bytes kept (stored state and merged cache) once ``num_tasks`` tasks have ended,
         for a trunk whose parameters take ``trunk_bytes``."""
 
+    def penalised_bytes(self, actor: Actor) -> int:
+        """Bytes of the parameters the penalty anchors: the whole trunk unless a variant
+        penalises less (the authors' first-layer forms)."""
+        return nbytes(list(actor.trunk.parameters()))
+
     # ----------------------------------------------------------------- hooks
     def before_task(self, ctx: TaskContext) -> None:
         cap = self.config.memory_cap_mb
         if cap is None:
             return
         num_tasks = ctx.agent.num_tasks
-        needed = self._planned_bytes(nbytes(list(ctx.agent.actor.trunk.parameters())), num_tasks)
+        needed = self._planned_bytes(self.penalised_bytes(ctx.agent.actor), num_tasks)
         if needed > cap * MIB:
             raise ValueError(
                 f"{self.name}: memory_cap_mb={cap} is too small for what {num_tasks} tasks need "
@@ -114,6 +120,12 @@ class QuadraticPenalty(Method, ABC):
 def trunk_snapshot(actor: Actor) -> list[Tensor]:
     """Detached copies of the trunk's parameters: an anchor θ*."""
     return [p.detach().clone() for p in actor.trunk.parameters()]
+
+
+def first_layer_weight(actor: Actor) -> Tensor:
+    """The weight of the trunk's input layer: what the paper authors' L2 and EWC penalise
+    (``shared_linear1``'s weight in yangfanthu/ll_orthog, ewc.py lines 143-147)."""
+    return trunk_linears(actor)[0].weight
 
 
 def nbytes(tensors: list[Tensor]) -> int:

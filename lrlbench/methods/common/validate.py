@@ -45,6 +45,12 @@ REFERENCE = Rule(lambda v: v in ("memory", "buffer"), 'one of "memory", "buffer"
 fresh rows of the full past replay buffers every update (the paper authors' code)."""
 
 
+def one_of(*values: str) -> Rule:
+    """A string among ``values`` (a method's named variants)."""
+    return Rule(lambda v: isinstance(v, str) and v in values,
+                "one of " + ", ".join(f'"{v}"' for v in values))
+
+
 def optional(rule: Rule) -> Rule:
     """``rule``, or None."""
     return Rule(lambda v: v is None or rule.ok(v), f"{rule.valid} or None")
