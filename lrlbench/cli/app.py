@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import typer
 
-from lrlbench.cli import db, export, report, run, tasks, train
+from lrlbench.cli import db, episode, export, report, run, tasks, train
 from lrlbench.cli.common import UserError, console_err
 
 app = typer.Typer(
@@ -23,6 +23,7 @@ app.command("resume")(run.resume)
 app.command("status")(run.status)
 app.command("report")(report.report)
 app.command("export")(export.export)
+app.command("render-episode")(episode.render_episode)
 
 
 def main() -> None:
