@@ -138,8 +138,8 @@ def test_bad_database_files_are_refused_unchanged(tmp_path):
 
 def test_resume_errors(tmp_path):
     db = tmp_path / "runs.sqlite"
-    empty = lrlbench("resume", "--db", str(db))
-    assert empty.returncode == 2 and "no experiment" in empty.stderr
+    missing = lrlbench("resume", "--db", str(db))
+    assert missing.returncode == 2 and "no database at" in missing.stderr and not db.exists()
     assert lrlbench("run", "--algo", "random", *SMOKE, "--db", str(db)).returncode == 0
     unknown = lrlbench("resume", "--experiment", "nope", "--db", str(db))
     assert unknown.returncode == 2 and "nope" in unknown.stderr and "smoke-" in unknown.stderr
@@ -170,7 +170,10 @@ def test_readme_main_command_works_in_a_fresh_directory(tmp_path):
     assert result.returncode == 0, result.stderr
     methods = {m for (m,) in rows(tmp_path / "runs.sqlite", "select method from jobs "
                                                             "where state='done'")}
-    assert methods == {"oracle", "random", "sac", "l2", "ewc", "agem", "gem", "er", "clos",
+    from lrlbench.methods.registry import available
+
+    assert methods == set(available())  # every registered method, the paper's ten included
+    assert methods >= {"oracle", "random", "sac", "l2", "ewc", "agem", "gem", "er", "clos",
                        "apd"}
 
 

@@ -1,12 +1,24 @@
-"""What every command shares: consoles, the user-error type, option types."""
+"""What the commands share: consoles, the user-error type, option types, the checks of
+values that must hold before anything is written, and how run/resume launch their jobs."""
 
 from __future__ import annotations
 
+import math
+import os
+import re
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
+
+if TYPE_CHECKING:
+    from lrlbench.runner.ray_executor import RayCluster
+
+EXECUTORS = ("local", "ray")
 
 console = Console()
 console_err = Console(stderr=True)
@@ -30,3 +42,100 @@ def load_suite_or_fail(path: Path | None):
         return load_suite(path)
     except SuiteError as e:
         raise UserError(str(e)) from None
+
+
+EXPERIMENT_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]{0,63}")
+
+
+def check_experiment_name(name: str) -> str:
+    """A name is a folder of the checkpoint directory: a safe set of characters, so it can
+    neither leave that folder (`..`, `/`) nor hide in it (a leading dot)."""
+    if not EXPERIMENT_NAME.fullmatch(name):
+        raise UserError(f"--experiment {name!r}: a name is 1 to 64 letters, digits, '.', '_' "
+                        "or '-', not starting with '.'")
+    return name
+
+
+def check_lease(seconds: float) -> float:
+    """A lease shorter than a heartbeat's round trip livelocks (jobs taken over again and
+    again); NaN compares false with every deadline."""
+    if not math.isfinite(seconds) or seconds < 1:
+        raise UserError(f"--lease-seconds must be a finite number ≥ 1, got {seconds}")
+    return seconds
+
+
+def check_shared_db(url: str) -> str:
+    """Refuse an in-memory (or URI-named) SQLite database: it lives inside one process, and
+    lrlbench's workers are other processes."""
+    from lrlbench.db.connection import sqlite_file
+
+    if url.startswith("sqlite") and sqlite_file(url) is None:
+        raise UserError(f"--db {url}: an in-memory SQLite database exists only inside one "
+                        "process, and the jobs run in worker processes; give a file path "
+                        "(e.g. runs.sqlite) or a PostgreSQL URL")
+    return url
+
+
+def cores() -> int:
+    """The cores this process may run on (its CPU affinity, as a batch scheduler sets it)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+@dataclass(frozen=True)
+class Launch:
+    """How to run the jobs: which executor, where, how many at once, with how many cores."""
+
+    executor: str
+    ray_address: str | None
+    cpus_per_job: int
+    workers: int | None
+    checkpoints: Path | None
+
+    @classmethod
+    def check(cls, executor: str, ray_address: str | None, cpus_per_job: int,
+              workers: int | None, checkpoints: Path | None) -> Launch:
+        if executor not in EXECUTORS:
+            raise UserError(f"unknown executor {executor!r}; valid: {', '.join(EXECUTORS)}")
+        if ray_address is not None and executor != "ray":
+            raise UserError("--ray-address needs --executor ray")
+        if cpus_per_job <= 0:
+            raise UserError(f"--cpus-per-job must be > 0, got {cpus_per_job}")
+        if workers is not None and workers <= 0:
+            raise UserError(f"--workers must be > 0, got {workers}")
+        if workers is not None and ray_address is not None:
+            raise UserError("--workers applies to a local Ray instance or pool; a Ray cluster "
+                            "(--ray-address) runs as many jobs as it has CPUs")
+        return cls(executor, ray_address, cpus_per_job, workers, checkpoints)
+
+    def workers_for(self, n_jobs: int) -> int:
+        """Worker processes for `n_jobs` unfinished jobs: --workers (default: one per core),
+        at most one per job and per `cpus_per_job` cores (more would only share them)."""
+        return max(1, min(self.workers or n_jobs, n_jobs, cores() // self.cpus_per_job))
+
+    def note_capped(self, n_jobs: int) -> None:
+        """Say so when --workers asked for more processes than `workers_for` gives."""
+        given = self.workers_for(n_jobs)
+        if self.workers is not None and self.workers > given and self.ray_address is None:
+            console.print(f"[yellow]note:[/] --workers {self.workers} capped at {given} (this "
+                          f"machine has {cores()} core(s); {n_jobs} job(s) to run)",
+                          highlight=False)
+
+    @contextmanager
+    def connect(self, url: str) -> Iterator[RayCluster | None]:
+        """The Ray cluster to run on (refused here, before anything is written, if it cannot
+        reach the database), or None for the local pool."""
+        if self.executor != "ray":
+            yield None
+            return
+        from lrlbench.runner.ray_executor import RayCluster, RayExecutorError
+
+        try:
+            cluster = RayCluster(url, self.ray_address, None if self.ray_address
+                                 else self.workers_for(cores()) * self.cpus_per_job)
+        except RayExecutorError as e:
+            raise UserError(str(e)) from None
+        with cluster:
+            yield cluster

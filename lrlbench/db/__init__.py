@@ -10,10 +10,13 @@ reader of what jobs computed (latest row wins, a job's provenance). `Store` (`st
 thin facade a process holds; `open_store` opens one for the command line.
 """
 
+from lrlbench.db.connection import Fingerprint
 from lrlbench.db.errors import (
     ConfigMismatchError,
     DatabaseError,
+    IncompleteJobError,
     StoreError,
+    StoreLostError,
     UnknownExperimentError,
 )
 from lrlbench.db.experiments import ExperimentRow
@@ -33,6 +36,8 @@ __all__ = [
     "EvalKind",
     "EvalRow",
     "ExperimentRow",
+    "Fingerprint",
+    "IncompleteJobError",
     "JobRow",
     "JobSpec",
     "JobState",
@@ -40,6 +45,7 @@ __all__ = [
     "ResultJob",
     "Store",
     "StoreError",
+    "StoreLostError",
     "StoredEvaluation",
     "TrainRow",
     "UnknownExperimentError",

@@ -15,11 +15,13 @@ workers on many hosts agree on when a lease runs out whatever their own clocks s
 from __future__ import annotations
 
 import os
+import re
 import sqlite3
 import time
 import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
@@ -44,13 +46,15 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.orm import DeclarativeBase
 from sqlalchemy.pool import NullPool
 
-from lrlbench.db.errors import DatabaseError
+from lrlbench.db.errors import DatabaseError, StoreLostError
 from lrlbench.db.models import Meta
 
 SQLITE_BUSY_TIMEOUT_MS = 30_000
 SQLITE_MIN_VERSION = (3, 35)  # UPDATE … RETURNING
 READ_ONLY = "lrlbench_read_only"  # execution option: begin with a plain (deferred) BEGIN
 DATABASE_ID = "database_id"  # the meta key of `Database.database_id`
+MARKER = ("application", "lrlbench")  # the meta row that says a database is lrlbench's
+TABLES = frozenset({"experiments", "jobs", "evaluations", "train_log"})  # in every schema
 SCHEMA_LOCK = 7_240_518_011  # PostgreSQL advisory-lock key serialising schema changes
 _INSERTS = {"sqlite": sqlite.insert, "postgresql": postgresql.insert}
 SQLNow = datetime | ColumnElement[datetime]
@@ -81,8 +85,9 @@ class Database:
     unreadable database is refused now). One per process: never share one across fork/spawn.
     """
 
-    def __init__(self, url: str, *, clock: Callable[[], datetime] | None = None) -> None:
-        self.clock = clock
+    def __init__(self, url: str, *, clock: Callable[[], datetime] | None = None,
+                 read_only: bool = False) -> None:
+        self.clock, self.read_only, self.marked = clock, read_only, False
         try:
             parsed = make_url(url)
         except sa_exc.ArgumentError:
@@ -104,13 +109,16 @@ class Database:
                 _check_sqlite_place(shown, self.path)
         try:
             # pre_ping: a worker holding a connection for days survives a server restart.
-            self.engine = create_engine(parsed, pool_pre_ping=parsed.drivername != "sqlite")
+            # Read-only SQLite (reports, status): mode=ro, so not even the WAL switch writes.
+            self.engine = _read_only_sqlite(self.path) if read_only and self.path else \
+                create_engine(parsed, pool_pre_ping=parsed.drivername != "sqlite")
         except ImportError as e:
             hint = " (pip install 'lrlbench[postgres]')" if "postgres" in shown else ""
             raise DatabaseError(f"{shown}: database driver not installed ({e}){hint}") from None
         self.backend = self.engine.dialect.name
         if self.backend == "sqlite":
-            _configure_sqlite(self.engine)
+            if not (read_only and self.path):
+                _configure_sqlite(self.engine)
             self.clock = self.clock or _utcnow
         self.reader = self.engine.execution_options(**{READ_ONLY: True})
         self._id: str | None = None
@@ -164,8 +172,73 @@ class Database:
                 conn.execute(self.insert(Meta).values(key=DATABASE_ID, value=uuid.uuid4().hex)
                              .on_conflict_do_nothing(index_elements=["key"]))
                 self._id = conn.scalar(select(Meta.value).where(Meta.key == DATABASE_ID))
-        assert self._id is not None
+        if self._id is None or not re.fullmatch("[0-9a-f]{32}", self._id):
+            raise DatabaseError(f"{self.display_url}: meta row {DATABASE_ID} is not an lrlbench "
+                                f"database id (found {self._id!r})")
         return self._id
+
+    def pin(self) -> Fingerprint:
+        """What this database is now (its id, and for SQLite the file's device and inode), for
+        `check_same` to tell later whether it is still the one an experiment runs in."""
+        return Fingerprint(self.database_id(), _file_key(self.path) if self.path else None)
+
+    def check_same(self, pinned: Fingerprint) -> None:
+        """Raise StoreLostError when the database was deleted, replaced (another file at the
+        path, or another database behind the URL) or can no longer be read. Reads a SQLite
+        file read-only, so a deleted one is never created again."""
+        where = self.display_url
+        if self.path is not None:
+            try:
+                key = _file_key(self.path)
+            except FileNotFoundError:
+                raise StoreLostError(f"the database file {self.path} was deleted while the "
+                                     "experiment ran") from None
+            if key != pinned.file:
+                raise StoreLostError(f"the database file {self.path} was replaced by another "
+                                     "file while the experiment ran")
+            for file in (self.path, *(Path(f"{self.path}{s}") for s in ("-wal", "-shm"))):
+                # Before reading: SQLite maps -shm, and an immutable one raises SIGBUS.
+                if file.exists() and not os.access(file, os.R_OK | os.W_OK):
+                    raise StoreLostError(f"the database file {file} became read-only or "
+                                         "immutable while the experiment ran")
+        try:
+            with self.read_only_connection() as conn:
+                found = conn.scalar(select(Meta.value).where(Meta.key == DATABASE_ID))
+        except sa_exc.DBAPIError as e:
+            if self.path is None and isinstance(e, sa_exc.OperationalError):
+                return  # a server briefly unreachable; the lease and fencing cover it
+            raise StoreLostError(f"{where} cannot be read any more ({_one_line(e.orig)})"
+                                 ) from None
+        if found != pinned.database_id:
+            raise StoreLostError(f"{where} is no longer the database the experiment started in "
+                                 f"(database id {pinned.database_id}, now {found})")
+
+    def check_integrity(self) -> None:
+        """SQLite's `PRAGMA quick_check`, read-only: a damaged file is refused before anything
+        reads or writes it (about 0.1 s per 100 MB; run by the commands that open it)."""
+        if self.path is None or not self.path.exists():
+            return
+        try:
+            with self.read_only_connection() as conn:
+                problems = [r[0] for r in conn.exec_driver_sql("PRAGMA quick_check(3)")]
+        except sa_exc.DBAPIError as e:
+            problems = [_one_line(e.orig)]
+        if problems != ["ok"]:
+            first = " ".join(problems[0].replace("*** in database main ***", "").split())
+            raise DatabaseError(f"{self.display_url} is damaged ({first}); restore it "
+                                "from a backup (`sqlite3 FILE .recover` may save its rows)")
+
+    @contextmanager
+    def read_only_connection(self) -> Iterator[Connection]:
+        """A connection that cannot change the database: a SQLite file opened mode=ro (no WAL
+        switch, a missing file never created), else the reader."""
+        engine = self.reader if self.path is None else _read_only_sqlite(self.path)
+        try:
+            with engine.connect() as conn:
+                yield conn
+        finally:
+            if engine is not self.reader:
+                engine.dispose()
 
     @contextmanager
     def schema_transaction(self) -> Iterator[Connection]:
@@ -180,12 +253,11 @@ class Database:
         read-only connection, so a refused file keeps its bytes (no WAL switch, no journal)."""
         if self.path is not None and not self.path.exists():
             return None
-        engine = self.reader if self.path is None else _read_only_sqlite(self.path)
         what = (f"{self.path} is not a readable SQLite database" if self.path
                 else "cannot connect or read")
         url = self.display_url
         try:
-            with engine.connect() as conn:
+            with self.read_only_connection() as conn:
                 tables = set(inspect(conn).get_table_names())
                 if not tables:
                     return None
@@ -193,15 +265,32 @@ class Database:
                     raise DatabaseError(f"{url}: not an lrlbench database (it has tables "
                                         f"{', '.join(sorted(tables))} but no meta table)")
                 value = version_text(conn)
+                marker = conn.scalar(select(Meta.value).where(Meta.key == MARKER[0]))
         except sa_exc.DBAPIError as e:
             raise DatabaseError(f"{url}: {what} ({_one_line(e.orig)})") from None
-        finally:
-            if engine is not self.reader:
-                engine.dispose()
+        self.marked = marker == MARKER[1]
+        missing = sorted(TABLES - tables)
+        if not self.marked and (marker is not None or missing):  # older ones have no marker
+            why = (f"its meta table names application {marker!r}" if marker is not None
+                   else f"it has a meta table but no {missing[0]} table")
+            raise DatabaseError(f"{url}: not an lrlbench database ({why})")
         if value is None or not value.isdigit():
             raise DatabaseError(f"{url}: meta table has no valid schema_version "
                                 f"(found {value!r})")
         return int(value)
+
+
+@dataclass(frozen=True)
+class Fingerprint:
+    """What a database is, as `Database.pin` saw it: its id, and its file's (device, inode)."""
+
+    database_id: str
+    file: tuple[int, int] | None
+
+
+def _file_key(path: Path) -> tuple[int, int]:
+    st = os.stat(path)
+    return st.st_dev, st.st_ino
 
 
 def version_text(conn: Connection) -> str | None:

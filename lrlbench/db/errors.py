@@ -32,3 +32,12 @@ class UnknownExperimentError(StoreError):
         else:
             super().__init__(f"no experiment named {name!r}; existing: "
                              f"{', '.join(existing) if existing else '(none)'}")
+
+
+class StoreLostError(StoreError):
+    """The database an experiment runs in was deleted, replaced or became unusable under it;
+    whatever is written now would be lost, so the run stops."""
+
+
+class IncompleteJobError(StoreError):
+    """A job asked to be marked done without all its K×K final evaluations stored."""

@@ -15,7 +15,7 @@ from sqlalchemy import Connection, func, inspect, select, text
 
 import lrlbench
 from lrlbench.db import migrate
-from lrlbench.db.connection import Database, version_text
+from lrlbench.db.connection import MARKER, Database, version_text
 from lrlbench.db.errors import DatabaseError
 from lrlbench.db.models import SCHEMA_VERSION, Experiment, Meta
 
@@ -28,6 +28,10 @@ def init_schema(db: Database) -> None:
     """
     found = db.schema_version()
     if found == SCHEMA_VERSION:
+        if not db.marked:  # made before lrlbench marked its databases
+            with db.schema_transaction() as conn:
+                _mark(db, conn)
+            db.marked = True
         return
     if found is not None:
         raise version_error(db, found)
@@ -57,6 +61,8 @@ def upgrade(db: Database) -> tuple[int | None, int]:
     found = db.schema_version()
     if found is not None and found > SCHEMA_VERSION:
         raise version_error(db, found)
+    if found is not None:
+        _check_recorded(db, found)
     if found == SCHEMA_VERSION:
         return found, found
     backup = None if found is None else backup_path(db, found)
@@ -127,6 +133,34 @@ def _migrate(db: Database, conn: Connection) -> None:
     migrate.upgrade(conn)
     conn.execute(db.insert(Meta).values(key="lrlbench_version", value=lrlbench.__version__)
                  .on_conflict_do_nothing(index_elements=["key"]))
+    _mark(db, conn)
+
+
+def _mark(db: Database, conn: Connection) -> None:
+    """lrlbench's own row in `meta`: what tells its databases from another application's."""
+    conn.execute(db.insert(Meta).values(key=MARKER[0], value=MARKER[1])
+                 .on_conflict_do_nothing(index_elements=["key"]))
+
+
+def _check_recorded(db: Database, found: int) -> None:
+    """Refuse to upgrade when `meta.schema_version` disagrees with the tables or with Alembic's
+    revision (a hand-edited row): migrating from the wrong version would change nothing, or
+    break the database."""
+    with db.read_only_connection() as conn:
+        revision = migrate.current_revision(conn)
+        tables = set(inspect(conn).get_table_names())
+        columns = ({c["name"] for c in inspect(conn).get_columns("attempts")}
+                   if "attempts" in tables else set())
+    # Each migration's mark on the tables: 2 adds `attempts`, 3 its provenance columns,
+    # 4 the `policy_drift` table.
+    actual = (1 if "attempts" not in tables else 4 if "policy_drift" in tables
+              else 3 if "lrlbench_version" in columns else 2)
+    by_alembic = int(revision) if revision and revision.isdigit() else 1
+    if found != actual or by_alembic != actual:
+        raise DatabaseError(f"{db.display_url}: meta.schema_version says {found} but its tables "
+                            f"are those of schema {actual} (alembic revision {revision or 'none'})"
+                            f"; it was changed outside lrlbench, so nothing was changed: restore "
+                            f"a backup, or set schema_version back to {actual}")
 
 
 def _version_in(conn: Connection) -> int | None:

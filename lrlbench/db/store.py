@@ -12,11 +12,13 @@ from __future__ import annotations
 from typing import Any
 
 from lrlbench.db import experiments, queue, results, schema
-from lrlbench.db.connection import Database, database_url, sqlite_file
+from lrlbench.db.connection import Database, Fingerprint, database_url, sqlite_file
 from lrlbench.db.errors import (
     ConfigMismatchError,
     DatabaseError,
+    IncompleteJobError,
     StoreError,
+    StoreLostError,
     UnknownExperimentError,
 )
 from lrlbench.db.experiments import ExperimentRow
@@ -32,11 +34,14 @@ __all__ = [
     "DatabaseError",
     "EvalRow",
     "ExperimentRow",
+    "Fingerprint",
+    "IncompleteJobError",
     "JobRow",
     "JobSpec",
     "Provenance",
     "Store",
     "StoreError",
+    "StoreLostError",
     "StoredEvaluation",
     "TrainRow",
     "UnknownExperimentError",
@@ -74,6 +79,8 @@ class Store(Database):
     retry_failed = queue.retry_failed
     write_evaluations = queue.write_evaluations
     write_train_log = queue.write_train_log
+    write_drift = queue.write_drift
+    end_attempt = queue.end_attempt
     jobs = queue.jobs
     job = queue.job
     attempts = queue.attempts
@@ -97,22 +104,31 @@ class Store(Database):
         return names[-1] if names else None
 
 
-def open_store(db: str, *, create: bool = True) -> Store:
-    """A Store on `db` (a URL or a SQLite file path). create=True makes the schema if the
-    database is empty (run, resume, status); create=False (reports) refuses a missing file or
-    an empty database instead, so reading never creates one. Errors: one-line StoreError."""
+def open_store(db: str, *, create: bool = True, writable: bool | None = None) -> Store:
+    """A Store on `db` (a URL or a SQLite file path), its integrity checked (SQLite's
+    quick_check) and marked as lrlbench's. create=True makes the schema if the database is
+    empty (run); create=False (resume, status, reports) refuses a missing file or an empty
+    database instead, so only `run` ever creates one. `writable` (default: `create`) False
+    opens a SQLite file read-only, so reading cannot change a byte of it (not even a 0-byte
+    file). Errors: one-line StoreError."""
     url = database_url(db)
     path = sqlite_file(url)
     if not create and path is not None and not path.exists():
         raise DatabaseError(f"no database at {path}; results are written by lrlbench run (or "
                             f"pass --db)")
-    store = Store(url)
-    if create:
-        store.init_schema()
-        return store
-    store.check_version()
-    if store.schema_version() is None:
+    store = Store(url, read_only=not (create if writable is None else writable))
+    try:
+        store.check_integrity()
+        if create:
+            store.init_schema()
+            return store
+        store.check_version()
+        if store.schema_version() is None:
+            raise DatabaseError(f"{store.display_url} holds no lrlbench results (no tables yet);"
+                                f" results are written by lrlbench run")
+        if not store.read_only:
+            store.init_schema()  # current: only marks a database made before the marker
+    except StoreError:
         store.close()
-        raise DatabaseError(f"{store.display_url} holds no lrlbench results (no tables yet); "
-                            f"results are written by lrlbench run")
+        raise
     return store

@@ -19,13 +19,6 @@ DEFAULT_SUITE = "dclaw10.toml"
 GEOM_TYPES = ("box", "cylinder", "sphere", "polygon", "prism")
 # Number of size values each geom type takes (half-extents, radii, half-heights).
 _SIZE_LEN = {"box": 3, "cylinder": 2, "sphere": 1, "polygon": 2, "prism": 1}
-_SIZE_MEANING = {
-    "box": "[half_x, half_y, half_z]",
-    "cylinder": "[radius, half_height]",
-    "sphere": "[radius]",
-    "polygon": "[circumradius, half_height]",
-    "prism": "[half_height]",
-}
 
 
 class SuiteError(ValueError):
@@ -167,12 +160,9 @@ class Range:
 
 # Physically sensible, generous bounds: wide enough for any real variation of the claw and
 # valves, narrow enough that no value can hang the simulator or blow up memory.
-POSITIVE_LENGTH = Range(0, 1, lo_open=True)  # metres
-COORDINATE = Range(-1, 1)  # metres from the hinge
-ANGLE = Range(-100, 100)  # radians
-DEGREES = Range(-360, 360)
-WEIGHT = Range(-1e4, 1e4)  # reward weights and bonuses
-THRESHOLD = Range(0, 100, lo_open=True)
+POSITIVE_LENGTH, COORDINATE = Range(0, 1, lo_open=True), Range(-1, 1)  # metres
+ANGLE, DEGREES = Range(-100, 100), Range(-360, 360)  # radians, degrees
+WEIGHT, THRESHOLD = Range(-1e4, 1e4), Range(0, 100, lo_open=True)  # reward weights, thresholds
 MAX_PIECES = 64  # copies, polygon sides, prism vertices
 _ID = re.compile(r"[A-Za-z0-9_-]{1,32}")
 _TEXT = re.compile(r"[^\x00-\x1f\x7f]{1,200}")

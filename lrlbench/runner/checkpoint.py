@@ -61,9 +61,9 @@ def save(path: Path, state: dict[str, Any], identity: Identity, attempt: int) ->
     data = payload.getvalue()
     header = {"format": FORMAT, "identity": asdict(identity), "attempt": attempt,
               "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         with tmp.open("wb") as f:
             f.write(MAGIC + json.dumps(header).encode() + b"\n")
             f.write(data)

@@ -3,6 +3,10 @@ whichever executor runs them."""
 
 from __future__ import annotations
 
+import os
+import socket
+from datetime import datetime
+
 from rich.console import Console
 from rich.progress import (
     BarColumn,
@@ -61,3 +65,27 @@ class JobsDisplay:
                 self.console.print(f"job {j.id} ({j.method}, {j.order_id}, seed {j.seed}) "
                                    f"{j.state}{extra}", highlight=False)
             self.last_state[j.id] = j.state
+
+
+def worker_liveness(job: JobRow, now: datetime) -> str:
+    """What is known of a running job's worker: its lease ran out (the worker died or hangs),
+    or it ran on this host and its process is gone."""
+    if job.state != JobState.RUNNING:
+        return ""
+    if job.lease_expires_at is not None and job.lease_expires_at < now:
+        late = (now - job.lease_expires_at).total_seconds()
+        return f"lease expired {late:.0f} s ago: worker dead or hung; resume takes it over"
+    host, _, pid = (job.worker or "").rpartition(":")
+    if host == socket.gethostname() and pid.isdigit() and not _alive(int(pid)):
+        return f"worker pid {pid} is gone; resume takes the job over when its lease ends"
+    return ""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # another user's process
+    return True

@@ -13,11 +13,17 @@ from multiprocessing.process import BaseProcess
 from pathlib import Path
 
 from rich.console import Console
+from sqlalchemy.exc import DBAPIError
 
-from lrlbench.db import JobRow, JobState, Store
+from lrlbench.db import Fingerprint, JobRow, JobState, Store, StoreLostError
 from lrlbench.runner.display import JobsDisplay
 from lrlbench.runner.experiment import Protocol
-from lrlbench.runner.worker import worker_main
+from lrlbench.runner.worker import STORE_LOST_EXIT, worker_main
+
+EXIT_CODES = {"done": 0, "failed": 3, "incomplete": 4, "store lost": STORE_LOST_EXIT,
+              "interrupted": 130}
+"""`lrlbench run` and `resume` exit with the code of their `outcome` (2: refused before
+anything was written or started)."""
 
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -38,17 +44,20 @@ def thread_limits(threads: int) -> Iterator[None]:
 
 
 def run_local(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: Path,
-              workers: int, console: Console, *, threads: int = 1, poll_s: float = 1.0) -> str:
+              workers: int, console: Console, *, threads: int = 1, poll_s: float = 1.0,
+              pinned: Fingerprint | None = None) -> str:
     """Run every unfinished job of the experiment; returns its `outcome`.
 
     A SIGINT or SIGTERM sent to this process alone (as `timeout`, systemd and batch
     schedulers send it, not a terminal's Ctrl-C to the whole group) is passed on to the
     workers, which checkpoint and put their jobs back to pending. A worker that dies is
-    reported, and the others go on.
+    reported, and the others go on. A database that is no longer the `pinned` one (deleted,
+    replaced) stops the workers: the outcome is 'store lost', as when workers could not use it.
     """
     ctx = mp.get_context("spawn")
     procs = [ctx.Process(target=worker_main, name=f"lrlbench-worker-{n}",
-                         args=(url, experiment_id, protocol, str(checkpoint_dir), threads))
+                         args=(url, experiment_id, protocol, str(checkpoint_dir), threads, 2.0,
+                               pinned))
              for n in range(workers)]
     with thread_limits(threads):
         for p in procs:
@@ -59,33 +68,66 @@ def run_local(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: 
         if not stop.is_set():
             console.print("[yellow]interrupted: workers are checkpointing their jobs…[/]")
         stop.set()
-        for p in procs:
-            if p.pid is not None and p.is_alive():
-                os.kill(p.pid, signum)
+        _signal(procs, signum)
 
     previous = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
     store = Store(url)
     display = JobsDisplay(console, protocol)
     reported: set[int] = set()
+    lost: str | None = None
     try:
         with display:
-            while any(p.is_alive() for p in procs):
-                display.update(store.jobs(experiment_id))
+            while lost is None and any(p.is_alive() for p in procs):
+                lost = _poll(store, experiment_id, pinned, display)
                 _report_dead(procs, reported, console)
                 stop.wait(poll_s)
-            display.update(store.jobs(experiment_id))
+            lost = lost or _poll(store, experiment_id, pinned, display)
             _report_dead(procs, reported, console)
+        if lost is not None:
+            console.print(f"[red]error: {lost}; stopping the workers (what they write now "
+                          "is lost)[/]", highlight=False, soft_wrap=True)
+            _signal(procs, signal.SIGTERM)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         for p in procs:
             p.join()
-    return outcome(store.jobs(experiment_id), interrupted=stop.is_set())
+    if lost is not None or any(p.exitcode == STORE_LOST_EXIT for p in procs):
+        return "store lost"
+    try:
+        jobs = store.jobs(experiment_id)
+    except DBAPIError as e:
+        console.print(f"[red]error: {store.display_url} cannot be read "
+                      f"({str(e.orig).strip().splitlines()[0]})[/]", highlight=False)
+        return "store lost"
+    return outcome(jobs, interrupted=stop.is_set())
+
+
+def _signal(procs: list[BaseProcess], signum: int) -> None:
+    for p in procs:
+        if p.pid is not None and p.is_alive():
+            os.kill(p.pid, signum)
+
+
+def _poll(store: Store, experiment_id: int, pinned: Fingerprint | None,
+          display: JobsDisplay) -> str | None:
+    """Show the jobs' progress; returns why the database is lost, if it is. A failed read
+    (a locked or briefly unreachable database) only skips this update."""
+    try:
+        if pinned is not None:
+            store.check_same(pinned)
+        display.update(store.jobs(experiment_id))
+    except StoreLostError as e:
+        return str(e)
+    except DBAPIError:
+        pass
+    return None
 
 
 def outcome(jobs: list[JobRow], *, interrupted: bool) -> str:
     """What a run came to: 'interrupted', 'incomplete' (jobs left unfinished: their workers
-    died), 'failed' (some job failed) or 'done' (every job of the grid finished)."""
+    died), 'failed' (some job failed) or 'done' (every job of the grid finished); the
+    executors add 'store lost'. `EXIT_CODES` maps each to the command's exit code."""
     states = {j.state for j in jobs}
     if interrupted:
         return "interrupted"
@@ -100,8 +142,13 @@ def _report_dead(procs: list[BaseProcess], reported: set[int], console: Console)
         if n in reported or p.is_alive() or p.exitcode in (0, None):
             continue
         reported.add(n)
+        alive = sum(q.is_alive() for q in procs)
+        if p.exitcode == STORE_LOST_EXIT:
+            console.print(f"[red]worker {n} (pid {p.pid}) stopped: it cannot use the database "
+                          f"(its line above says why)[/]; {alive} worker(s) left",
+                          highlight=False)
+            continue
         how = (f"was killed by signal {-p.exitcode}" if p.exitcode < 0
                else f"exited with code {p.exitcode}")
-        alive = sum(q.is_alive() for q in procs)
         console.print(f"[red]worker {n} (pid {p.pid}) {how}[/]; its job goes back to the "
                       f"queue when its lease expires; {alive} worker(s) left", highlight=False)

@@ -23,7 +23,7 @@ from typing import Any
 
 from rich.console import Console
 
-from lrlbench.db import JobState, Store
+from lrlbench.db import Fingerprint, JobState, Store, StoreLostError
 from lrlbench.runner.display import JobsDisplay
 from lrlbench.runner.executor import outcome
 from lrlbench.runner.experiment import Protocol
@@ -37,8 +37,10 @@ class RayExecutorError(RuntimeError):
 
 
 def run_job_task(url: str, experiment_id: int, job_id: int, protocol: Protocol,
-                 checkpoint_dir: str, threads: int, poll_s: float = 1.0) -> str:
-    """Body of one Ray task: claim job `job_id` and run it; returns what became of it."""
+                 checkpoint_dir: str, threads: int, poll_s: float = 1.0,
+                 pinned: Fingerprint | None = None) -> str:
+    """Body of one Ray task: claim job `job_id` and run it; returns what became of it
+    ('store lost': the database was deleted, replaced or cannot be written)."""
     import torch
 
     torch.set_num_threads(threads)
@@ -48,6 +50,8 @@ def run_job_task(url: str, experiment_id: int, job_id: int, protocol: Protocol,
     store = Store(url)
     try:
         while not stop.is_set():
+            if pinned is not None:
+                store.check_same(pinned)
             job = store.claim_job(experiment_id, worker_name(), protocol.lease_seconds,
                                   job_id=job_id)
             if job is None:
@@ -57,10 +61,12 @@ def run_job_task(url: str, experiment_id: int, job_id: int, protocol: Protocol,
                 stop.wait(poll_s)  # another worker holds a live lease: wait for it to end
                 continue
             outcome = run_claimed(store, url, experiment_id, job, protocol, Path(checkpoint_dir),
-                                  stop)
+                                  stop, pinned)
             if outcome != "lease lost":
                 return outcome
         return "interrupted"
+    except StoreLostError:
+        return "store lost"
     finally:
         store.close()
         if previous is not None:
@@ -114,13 +120,14 @@ class RayCluster:
 
     def run(self, url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: Path,
             job_ids: Sequence[int], console: Console, *, cpus_per_job: int = 1,
-            poll_s: float = 1.0) -> str:
-        """Run the given unfinished jobs as Ray tasks; returns 'done' or 'interrupted'."""
+            poll_s: float = 1.0, pinned: Fingerprint | None = None) -> str:
+        """Run the given unfinished jobs as Ray tasks; returns their `outcome` ('store lost'
+        when the database is no longer the `pinned` one, or a task could not use it)."""
         ray = self.ray
         store = Store(url)
         task = ray.remote(run_job_task).options(num_cpus=cpus_per_job, max_retries=MAX_RETRIES)
         refs = {task.remote(url, experiment_id, job_id, protocol, str(checkpoint_dir.resolve()),
-                            cpus_per_job): job_id for job_id in job_ids}
+                            cpus_per_job, 1.0, pinned): job_id for job_id in job_ids}
         pending = list(refs)
         # Ctrl-C sets a flag the loop checks, rather than a KeyboardInterrupt that could land
         # inside Ray's or the database's calls; a second Ctrl-C interrupts at once.
@@ -131,14 +138,26 @@ class RayCluster:
             signal.signal(signal.SIGINT, signal.default_int_handler)
 
         previous = signal.signal(signal.SIGINT, on_sigint)
+        lost = False
         try:
             with JobsDisplay(console, protocol) as display:
-                while pending and not interrupted.is_set():
+                while pending and not interrupted.is_set() and not lost:
                     done, pending = ray.wait(pending, num_returns=len(pending), timeout=poll_s)
                     for ref in done:
-                        _settle(ray, ref, refs[ref], console)
+                        lost |= _settle(ray, ref, refs[ref], console) == "store lost"
+                    try:
+                        if pinned is not None:
+                            store.check_same(pinned)
+                    except StoreLostError as e:
+                        console.print(f"[red]error: {e}; cancelling the tasks[/]",
+                                      highlight=False, soft_wrap=True)
+                        lost = True
+                        break
                     display.update(store.jobs(experiment_id))
-                display.update(store.jobs(experiment_id))
+            if lost:
+                for ref in pending:
+                    ray.cancel(ref)
+                return "store lost"
             if interrupted.is_set():
                 console.print("[yellow]interrupted: Ray tasks are checkpointing their jobs…[/]")
                 for ref in pending:
@@ -164,13 +183,14 @@ def _check_reachable(address: str) -> None:
                                f"`ray start --head` running there?)") from None
 
 
-def _settle(ray: Any, ref: Any, job_id: int, console: Console) -> None:
-    """Collect a finished task; a task that failed outside its job is reported, not raised
-    (its job stays claimable, so `lrlbench resume` picks it up)."""
+def _settle(ray: Any, ref: Any, job_id: int, console: Console) -> str | None:
+    """Collect a finished task's outcome; a task that failed outside its job is reported, not
+    raised (its job stays claimable, so `lrlbench resume` picks it up)."""
     try:
-        ray.get(ref)
+        return ray.get(ref)
     except ray.exceptions.TaskCancelledError:
         pass
     except ray.exceptions.RayError as e:
         console.print(f"[red]Ray task of job {job_id} failed:[/] {str(e).splitlines()[0]}",
                       highlight=False)
+    return None
