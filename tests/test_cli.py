@@ -75,7 +75,7 @@ def finished_by_two_revisions(db: Path) -> None:
     """A smoke experiment whose two jobs were finished by revisions aaaaaaaa and bbbbbbbb."""
     from dataclasses import replace
 
-    from lrlbench.db import AttemptProvenance, JobSpec, Store
+    from lrlbench.db import AttemptProvenance, EvalKind, EvalRow, JobSpec, Store
     from lrlbench.envs import load_suite
     from lrlbench.runner.experiment import build_protocol, load_presets
 
@@ -89,7 +89,9 @@ def finished_by_two_revisions(db: Path) -> None:
     for sha in "ab":
         job = store.claim_job(exp, "w", 60.0, provenance=replace(
             AttemptProvenance.collect(), git_sha=sha * 40, dirty=False))
-        assert job is not None and store.finish_job(job.id, job.attempt)
+        assert job is not None and store.write_evaluations(job.id, job.attempt, [
+            EvalRow(EvalKind.FINAL, 0, 0, "T0", 160, 1.0, 0.0, 0.0, 1)])
+        assert store.finish_job(job.id, job.attempt)
     store.close()
 
 
@@ -117,3 +119,33 @@ def test_resume_says_when_finished_jobs_came_from_other_code(tmp_path):
     assert "aaaaaaaa" in status.stdout and "bbbbbbbb" in status.stdout
     info = lrlbench("db", "info", "--db", str(db))
     assert "aaaaaaaa (1 job), bbbbbbbb (1 job)" in " ".join(info.stdout.split())
+
+
+@pytest.fixture(scope="module")
+def smoke_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A finished smoke experiment of two methods (~20 s), shared by the status tests."""
+    db = tmp_path_factory.mktemp("smoke") / "runs.sqlite"
+    result = subprocess.run([sys.executable, "-m", "lrlbench", "run", "--algo", "sac", "--algo",
+                             "ewc", "--preset", "smoke", "--workers", "1", "--db", str(db)],
+                            capture_output=True, text=True, timeout=600, cwd=db.parent)
+    assert result.returncode == 0, result.stderr
+    return db
+
+
+@pytest.mark.slow
+def test_status_fits_80_columns_without_cutting_names(smoke_db: Path):
+    result = subprocess.run([sys.executable, "-m", "lrlbench", "status", "--db", str(smoke_db)],
+                            capture_output=True, text=True, timeout=300,
+                            env={**os.environ, "COLUMNS": "80"})
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    assert all(len(line) <= 80 for line in lines), lines
+    rows = [[c.strip() for c in line.split("│")[1:-1]] for line in lines if "│" in line]
+    assert [r[1] for r in rows] == ["sac", "ewc"] and [r[4] for r in rows] == ["done"] * 2
+    assert "…" not in result.stdout
+    note = " ".join(result.stdout.split())
+    assert "left out to fit 80 columns: " in note and "heartbeat" in note
+    wide = subprocess.run([sys.executable, "-m", "lrlbench", "status", "--db", str(smoke_db)],
+                          capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "COLUMNS": "200"})
+    assert "heartbeat" in wide.stdout and "left out" not in wide.stdout

@@ -77,6 +77,11 @@ def final_row(i: int, j: int, mean_return: float, step: int = 100) -> EvalRow:
     return EvalRow(EvalKind.FINAL, i, j, ORDER[j], step, mean_return, 1.0, 0.5, 5)
 
 
+def all_finals(value: float = 1.0) -> list[EvalRow]:
+    """The K×K final evaluations a job must have stored to be marked done."""
+    return [final_row(i, j, value) for i in range(len(ORDER)) for j in range(len(ORDER))]
+
+
 @pytest.fixture
 def db_path(tmp_path: Path) -> Path:
     return tmp_path / "runs.sqlite"
@@ -111,11 +116,12 @@ def test_schema_created_once_and_reinit_is_a_noop(db_url: str) -> None:
     first = Store(db_url)
     first.init_schema()
     assert {t: count(db_url, t) for t in TABLES} == {
-        "meta": 2, "experiments": 0, "jobs": 0, "evaluations": 0, "train_log": 0, "attempts": 0}
+        "meta": 3, "experiments": 0, "jobs": 0, "evaluations": 0, "train_log": 0, "attempts": 0}
     first.close()
     before = dump(db_url)
     assert dict(before["meta"]) == {"schema_version": str(SCHEMA_VERSION),
-                                    "lrlbench_version": lrlbench.__version__}
+                                    "lrlbench_version": lrlbench.__version__,
+                                    "application": "lrlbench"}
     assert before["alembic_version"] == [(migrate.head_revision(),)]
     again = Store(db_url)
     again.init_schema()
@@ -210,10 +216,14 @@ def test_older_schema_refused_until_upgraded_keeping_its_data(db_url: str, legac
     assert store.upgrade() == (SCHEMA_VERSION, SCHEMA_VERSION)
     store.init_schema()  # accepted now
     new = dump(db_url)
-    assert {t: rows for t, rows in new.items() if t in old and t not in ("meta",
-                                                                           "alembic_version")} \
-        == {t: rows for t, rows in old.items() if t not in ("meta", "alembic_version")}
-    assert dict(new["meta"]) == {"schema_version": str(SCHEMA_VERSION), "lrlbench_version": "0.1.0"}
+    skip = ("meta", "alembic_version", "jobs")
+    assert {t: rows for t, rows in new.items() if t in old and t not in skip} \
+        == {t: rows for t, rows in old.items() if t not in skip}
+    # jobs keep every value; schema 4 appends method_bytes, unknown (NULL) for old jobs.
+    assert [row[:-1] for row in new["jobs"]] == old["jobs"]
+    assert {row[-1] for row in new["jobs"]} == {None}
+    assert dict(new["meta"]) == {"schema_version": str(SCHEMA_VERSION), "lrlbench_version": "0.1.0",
+                                 "application": "lrlbench"}  # the upgrade marks it as lrlbench's
     assert new["alembic_version"] == [(migrate.head_revision(),)] and new["attempts"] == []
     np.testing.assert_array_equal(results.final_matrices(store, 1)[1][0], [12.5, np.nan, np.nan])
     # The upgraded database works: the old job is claimed (its lease long expired) and resumes.
@@ -361,6 +371,7 @@ def test_expired_lease_reclaimed_and_zombie_fenced(db_url: str, store: Store) ->
 
     assert b.heartbeat(new.id, new.attempt, task_index=1, step=5, steps_per_s=9.0,
                        lease_seconds=LEASE)
+    assert b.write_evaluations(new.id, new.attempt, all_finals())
     assert b.finish_job(new.id, new.attempt)
     job = store.jobs(eid)[0]
     assert (job.state, job.task_index, job.step, job.finished_at) == (
@@ -383,6 +394,7 @@ def test_claim_of_one_named_job(db_url: str, store: Store) -> None:
     clock.now += timedelta(seconds=LEASE + 1)
     retry = s.claim_job(eid, "retry-of-task-3", LEASE, job_id=3)
     assert retry is not None and (retry.id, retry.attempt) == (3, 2)
+    assert s.write_evaluations(retry.id, retry.attempt, all_finals())
     assert s.finish_job(retry.id, retry.attempt)
     assert s.claim_job(eid, "late", LEASE, job_id=3) is None  # done stays done
     assert s.claim_job(eid, "w", LEASE, job_id=99) is None
@@ -426,7 +438,7 @@ def claim_all(url: str, fresh_url: str, eid: int, name: str, barrier: Any, resul
         race_id = s.get_or_create_experiment("race", {"x": 1}, provenance=PROV)
         while (job := s.claim_job(eid, name, LEASE)) is not None:
             claimed.append((job.id, job.attempt))
-            assert s.write_evaluations(job.id, job.attempt, [final_row(0, 0, float(job.seed))])
+            assert s.write_evaluations(job.id, job.attempt, all_finals(float(job.seed)))
             assert s.finish_job(job.id, job.attempt)
         s.close()
     except Exception as e:  # reported to the parent, which fails the test
@@ -454,10 +466,10 @@ def test_concurrent_workers_claim_each_job_once(store: Store, db_url: str,
     claims = [c for _, claimed, _ in outcomes for c in claimed]
     assert sorted(claims) == [(j.id, 1) for j in store.jobs(eid)]
     assert {j.state for j in store.jobs(eid)} == {JobState.DONE}
-    assert count(db_url, "evaluations") == N_JOBS
+    assert count(db_url, "evaluations") == N_JOBS * len(ORDER) ** 2
     assert store.experiment_names() == ["e", "race"]
     assert count(db_url, "attempts") == N_JOBS
-    assert count(fresh, "meta") == 2
+    assert count(fresh, "meta") == 3
 
 
 # -- experiments --------------------------------------------------------------------------------
@@ -547,6 +559,7 @@ def test_every_attempt_records_what_computed_it(store: Store) -> None:
     assert store.attempts(resolved.id)[0].provenance.device == "cuda:1"
     other = store.attempts(faked.id)[0].provenance
     assert (other.revision, other.host, other.device) == ("a" * 8, "elsewhere", "cpu")
+    assert store.write_evaluations(faked.id, faked.attempt, all_finals())
     assert store.finish_job(faked.id, faked.attempt)
     by_id = {j.id: j.provenance for j in store.result_jobs(eid)}
     assert by_id[faked.id] == other
@@ -581,13 +594,18 @@ def test_schema_2_upgrades_with_its_provenance_unknown_not_today(db_url: str) ->
     store = Store(db_url)
     assert store.upgrade() == (2, SCHEMA_VERSION)
     new = dump(db_url)
-    assert {t: r for t, r in new.items() if t not in ("meta", "alembic_version", "attempts")} \
-        == {t: r for t, r in old.items() if t not in ("meta", "alembic_version", "attempts")}
+    changed = ("meta", "alembic_version", "attempts", "jobs")
+    assert {t: r for t, r in new.items() if t not in (*changed, "policy_drift")} \
+        == {t: r for t, r in old.items() if t not in changed}
+    assert new["policy_drift"] == []  # schema 4's table, empty
+    # Schema 4 appends jobs.method_bytes, unknown (NULL) for jobs stored before it.
+    assert [row[:-1] for row in new["jobs"]] == old["jobs"]
+    assert {row[-1] for row in new["jobs"]} == {None}
     ((*kept, lrlbench_version, sha, dirty, torch, mujoco, numpy, host, cpu, device,
-      precision),) = new["attempts"]
+      precision, wall_s, env_steps, peak_rss),) = new["attempts"]
     assert tuple(kept) == old["attempts"][0]
     assert (lrlbench_version, sha, dirty, torch, mujoco, numpy, host, cpu, device,
-            precision) == (None,) * 10
+            precision, wall_s, env_steps, peak_rss) == (None,) * 13
     done, never = store.result_jobs(1)
     assert done.provenance is not None and not done.provenance.known
     assert done.provenance.revision == "unknown" and never.provenance is None

@@ -11,6 +11,7 @@ from conftest import SEQUENCE, SEQUENCE_STEPS, SUITE, assert_same, run_lifelong
 
 from lrlbench.envs import FlatEnv
 from lrlbench.methods.registry import available, get
+from lrlbench.runner.drift import DRIFT_STATES, gaussian_kl
 from lrlbench.runner.engine import Interrupted, LifelongRun, MemorySink, Schedule, task_envs
 from lrlbench.sac.agent import SACAgent
 
@@ -61,6 +62,7 @@ def test_resume_from_a_mid_task_checkpoint_is_bit_identical(method_run) -> None:
     assert len(resumed.sink.checkpoints) == len(states) - n - 1
     assert_same(resumed.agent.state_dict(), run.agent.state_dict())
     assert_same(resumed.agent.method.state_dict(), run.agent.method.state_dict())
+    assert resumed.sink.drift == run.sink.drift  # the kept drift states travel in checkpoints
 
 
 def test_a_stop_checkpoints_at_the_next_episode_end_and_resumes_exactly() -> None:
@@ -127,3 +129,28 @@ def test_the_multitask_baseline_trains_every_task_in_turn_for_its_share_of_steps
     finals = [(r.trained_task_index, r.eval_task_index) for r in run.sink.evaluations
               if r.kind == "final"]
     assert finals == [(0, 0), (0, 1), (0, 2)]  # one row: the p matrix of a joint job
+
+
+def test_policy_drift_is_measured_on_each_past_tasks_kept_states() -> None:
+    """Oracle never touches a past task's trunk or head: zero drift, exactly; fine-tuned SAC's
+    task-0 policy moves. One row per past task, none for the last."""
+    oracle = run_lifelong(get("oracle").build(), order=("T0", "T3", "T6"))
+    assert [(d.task_index, d.task_id, d.kl, d.action_distance) for d in oracle.sink.drift] == [
+        (0, "T0", 0.0, 0.0), (1, "T3", 0.0, 0.0)]
+    sac = run_lifelong(get("sac").build())
+    (row,) = sac.sink.drift
+    assert row.kl > 0 and row.action_distance > 0
+    assert row.n_states == min(DRIFT_STATES, SEQUENCE_STEPS)  # every row of a small buffer
+    assert not run_lifelong(get("multitask").build()).sink.drift  # one phase: nothing to drift
+
+
+def test_the_gaussian_kl_is_the_kl_of_the_distributions() -> None:
+    import torch
+    from torch.distributions import Independent, Normal, kl_divergence
+
+    g = torch.Generator().manual_seed(0)
+    mean_p, mean_q = torch.randn(5, 9, generator=g), torch.randn(5, 9, generator=g)
+    log_p, log_q = torch.randn(5, 9, generator=g) * 0.3, torch.randn(5, 9, generator=g) * 0.3
+    expected = kl_divergence(Independent(Normal(mean_p, log_p.exp()), 1),
+                             Independent(Normal(mean_q, log_q.exp()), 1))
+    torch.testing.assert_close(gaussian_kl(mean_p, log_p, mean_q, log_q), expected)

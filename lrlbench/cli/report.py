@@ -1,5 +1,6 @@
 """`lrlbench report`: Table 1 (alone or beside the paper's or another database's), the
-reference runs' learning table, the per-task forgetting table, or one figure.
+reference runs' learning table, the per-task forgetting table, rliable's comparisons, or one
+figure.
 
 Read-only: the database is never created or modified. Everything that leaves nothing to show
 (no database, no experiment, no complete run, mixed numbers of tasks; with --strict, jobs of
@@ -32,16 +33,20 @@ def report(
     fig: Annotated[str | None, typer.Option(
         "--fig", help="2: final return per task; 3: return along training, a panel per task; "
         "4: P per task order; matrix: heatmap of the mean p(i, j) per method; learning: the "
-        "reference runs' curves.")] = None,
+        "reference runs' curves; drift: policy drift against forgetting; profiles: performance "
+        "profiles of final return / --threshold.")] = None,
     learning: Annotated[bool, typer.Option(
         "--learning", help="Per task of the reference runs: first step reaching --threshold, "
         "best and final return, final success, over seeds.")] = False,
     forgetting: Annotated[bool, typer.Option(
         "--forgetting", help="Per method and task: forgetting F_j = p(j, j) − p(K−1, j).")]
     = False,
+    comparisons: Annotated[bool, typer.Option(
+        "--comparisons", help="rliable's optimality gap per method and probability of "
+        "improvement per pair, 95 % CIs, on final return / --threshold.")] = False,
     threshold: Annotated[float, typer.Option(
-        "--threshold", help="Return that counts as learned (--learning, --fig learning).")]
-    = 900.0,
+        "--threshold", help="Return that counts as learned (--learning, --fig learning); "
+        "the score unit of --comparisons and --fig profiles.")] = 900.0,
     forgetting_over: Annotated[str, typer.Option(
         "--forgetting-over", help="Table's mean forgetting over the K−1 'earlier' tasks, or "
         "'all' K, the last counting 0 (Continual World).")] = "earlier",
@@ -69,17 +74,51 @@ def report(
         "revision, a dirty tree, or on different machines, devices or precisions.")] = False,
 ) -> None:
     """Table 1 or one figure of an experiment; works on partial results."""
-    from lrlbench.metrics import FORGETTING_OVER
-    from lrlbench.report.figures import FIGURES, check_path
+    from lrlbench.report.figures import check_path
     from lrlbench.report.frames import ReportError, load_results
+
+    _check_options((table, fig, learning, forgetting, comparisons), forgetting_over, ft_basis,
+                   against, fmt, out)
+    methods = None if not algo or "all" in algo else list(dict.fromkeys(algo))
+    try:
+        if fig is not None:
+            out = check_path(out or Path("matrix.png" if fig == "matrix" else f"fig{fig}.png"))
+        results = load_results(db_url(db), experiment,
+                               periodic=table or learning or fig in ("3", "learning"))
+        if fig is not None:
+            _figure(results, methods, order, fig, out, strict, threshold)
+        elif learning:
+            from lrlbench.report.learning import HEADERS, learning_table
+
+            t = learning_table(results, threshold)
+            _emit(t.title, HEADERS, t.cells(), t.frame, [n for n in (t.note,) if n], fmt, out)
+        elif forgetting:
+            _forgetting(results, methods, order, fmt, out)
+        elif comparisons:
+            _comparisons(results, methods, order, threshold, fmt, out, strict)
+        elif against is not None:
+            _against(results, methods, order, against, fmt, out)
+        else:
+            _table(results, methods, order, fmt, out, strict, forgetting_over, ft_basis)
+    except ReportError as e:
+        raise UserError(str(e)) from None
+
+
+def _check_options(mode: tuple[bool, str | None, bool, bool, bool], forgetting_over: str,
+                   ft_basis: str, against: str | None, fmt: str, out: Path | None) -> None:
+    """One mode (--table, --fig, --learning, --forgetting, --comparisons), and every value
+    valid for it, before any database is opened."""
+    from lrlbench.metrics import FORGETTING_OVER
+    from lrlbench.report.figures import FIGURES
     from lrlbench.report.tables import FORMATS
     from lrlbench.report.transfer import BASES
 
-    modes = [n for n, on in (("--table", table), ("--fig", fig is not None),
-                             ("--learning", learning), ("--forgetting", forgetting)) if on]
+    table, fig = mode[0], mode[1]
+    modes = [n for n, on in zip(("--table", "--fig", "--learning", "--forgetting",
+                                 "--comparisons"), mode, strict=True) if on not in (False, None)]
     if len(modes) != 1:
-        raise UserError(f"choose one of --table, --fig {'|'.join(FIGURES)}, --learning or "
-                        f"--forgetting")
+        raise UserError(f"choose one of --table, --fig {'|'.join(FIGURES)}, --learning, "
+                        f"--forgetting or --comparisons")
     if fig is not None and fig not in FIGURES:
         raise UserError(f"unknown figure {fig!r}; valid: {', '.join(FIGURES)}")
     if fmt not in FORMATS:
@@ -96,27 +135,6 @@ def report(
                         "(.png, .svg, .pdf)")
     if out is not None and not out.absolute().parent.is_dir():
         raise UserError(f"cannot write {out}: {out.absolute().parent} is not a directory")
-    methods = None if not algo or "all" in algo else list(dict.fromkeys(algo))
-    try:
-        if fig is not None:
-            out = check_path(out or Path("matrix.png" if fig == "matrix" else f"fig{fig}.png"))
-        results = load_results(db_url(db), experiment,
-                               periodic=table or learning or fig in ("3", "learning"))
-        if fig is not None:
-            _figure(results, methods, order, fig, out, strict, threshold)
-        elif learning:
-            from lrlbench.report.learning import HEADERS, learning_table
-
-            t = learning_table(results, threshold)
-            _emit(t.title, HEADERS, t.cells(), t.frame, [n for n in (t.note,) if n], fmt, out)
-        elif forgetting:
-            _forgetting(results, methods, order, fmt, out)
-        elif against is not None:
-            _against(results, methods, order, against, fmt, out)
-        else:
-            _table(results, methods, order, fmt, out, strict, forgetting_over, ft_basis)
-    except ReportError as e:
-        raise UserError(str(e)) from None
 
 
 def _emit(title: str, headers: Sequence[str], cells: list[list[str]], frame: pd.DataFrame,
@@ -155,6 +173,28 @@ def _forgetting(results: Results, methods: list[str] | None, order: str | None, 
           f"mean over complete runs", ("method", *map(str, frame.columns)), cells,
           frame.reset_index(names="method"),
           ["n/a: the task was last in every run (nothing after it to forget by)"], fmt, out)
+
+
+def _comparisons(results: Results, methods: list[str] | None, order: str | None,
+                 threshold: float, fmt: str, out: Path | None, strict: bool) -> None:
+    """rliable's comparisons as a table (one section of gaps, one of pairs)."""
+    from lrlbench.report.comparisons import HEADERS, PRIORITIES, comparisons_table
+    from lrlbench.report.render import Column, fitted
+
+    c = comparisons_table(results, methods, order, threshold=threshold, strict=strict)
+    if fmt != "rich":
+        _emit(c.title, HEADERS, c.cells, c.frame, c.notes, fmt, out)
+        return
+    columns = [Column(h, p, "left" if p == 0 else "right")
+               for h, p in zip(HEADERS, PRIORITIES, strict=True)]
+    rich = fitted(c.title, columns, [(None, s) for s in c.sections], c.notes,
+                  console.width if out is None else 200)
+    if out is None:
+        console.print(rich)
+        return
+    with out.open("w") as f:
+        Console(file=f, width=200, color_system=None).print(rich)
+    console.print(f"wrote {out} ({len(c.cells)} row(s))", highlight=False, soft_wrap=True)
 
 
 def _against(results: Results, methods: list[str] | None, order: str | None, against: str,
@@ -210,7 +250,9 @@ def _figure(results: Results, methods: list[str] | None, order: str | None, name
     drawn = figure(name, results, methods, order, strict=strict, threshold=threshold)
     save_figure(drawn, path)
     panels = sum(ax.get_label() != "<colorbar>" for ax in drawn.axes)
-    label = {"matrix": "the matrix", "learning": "the learning curves"}.get(name, f"Fig. {name}")
+    label = {"matrix": "the matrix", "learning": "the learning curves",
+             "drift": "policy drift against forgetting",
+             "profiles": "performance profiles"}.get(name, f"Fig. {name}")
     console.print(f"wrote {path} ({label}, {panels} panel(s), experiment "
                   f"{results.experiment})", highlight=False, soft_wrap=True)
     note = figure_note(drawn)

@@ -4,19 +4,27 @@ every evaluation in the results database, exact resume after any crash."""
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
-from rich.table import Table
 
-from lrlbench.cli.common import SuiteOption, UserError, console, load_suite_or_fail
+from lrlbench.cli.common import (
+    Launch,
+    SuiteOption,
+    UserError,
+    check_experiment_name,
+    check_lease,
+    check_shared_db,
+    console,
+    load_suite_or_fail,
+)
 
 if TYPE_CHECKING:
-    from lrlbench.db import ExperimentRow, Store
+    from datetime import datetime
+
+    from lrlbench.db import AttemptProvenance, ExperimentRow, JobRow, Store
     from lrlbench.runner.experiment import Protocol
     from lrlbench.runner.ray_executor import RayCluster
 
@@ -27,9 +35,10 @@ ExperimentOption = Annotated[str | None, typer.Option(
     "--experiment", help="Experiment name (default: the preset and a hash of its settings "
     "for run; the latest experiment for resume and status).")]
 WorkersOption = Annotated[int | None, typer.Option(
-    help="Worker processes (default: the number of cores).")]
+    help="Worker processes (default and most: the cores, at most one per unfinished job).")]
 LeaseOption = Annotated[float, typer.Option(
-    help="Seconds a job's lease lasts without a heartbeat before another worker may take it.")]
+    help="Seconds (≥ 1) a job's lease lasts without a heartbeat before another worker may "
+    "take it.")]
 ExecutorOption = Annotated[str, typer.Option(
     help="local: worker processes on this machine; ray: one Ray task per job.")]
 RayAddressOption = Annotated[str | None, typer.Option(
@@ -37,40 +46,55 @@ RayAddressOption = Annotated[str | None, typer.Option(
 CpusPerJobOption = Annotated[int, typer.Option(help="CPU cores (torch threads) per job.")]
 CheckpointDirOption = Annotated[Path | None, typer.Option(
     "--checkpoint-dir", help="Folder for checkpoints (default: beside a SQLite file, else "
-    "./lrlbench-checkpoints); on a cluster, a shared filesystem every node mounts at one path.",
+    "./lrlbench-checkpoints), in a subfolder per database id; on a cluster, a shared "
+    "filesystem every node mounts at one path.",
     file_okay=False)]
-EXECUTORS = ("local", "ray")
 
 
 def db_url(db: str) -> str:
     """`--db` as a URL (`lrlbench.db.connection.database_url`, imported here: --help stays
-    fast)."""
+    fast); an in-memory SQLite database is refused (`check_shared_db`)."""
     from lrlbench.db.connection import database_url
 
-    return database_url(db)
+    return check_shared_db(database_url(db))
 
 
-def checkpoint_dir(url: str, experiment: str, root: Path | None = None) -> Path:
-    """Checkpoints live in `root`, else in a folder beside a SQLite database, else in the
-    working directory; one subfolder per experiment, as an absolute path (jobs store it)."""
-    if root is not None:
-        return (root / experiment).resolve()
+def checkpoint_dir(url: str, experiment: str, database_id: str, root: Path | None = None
+                   ) -> Path:
+    """Checkpoints live in a folder beside a SQLite database, else in `root/<database id>`
+    (so databases sharing `--checkpoint-dir` never collide; the default root is the working
+    directory); one subfolder per experiment, as an absolute path (jobs store it). A name
+    that would leave the folder is refused."""
     from lrlbench.db.connection import sqlite_file
 
     db_path = sqlite_file(url)
-    if db_path is not None:
-        return (db_path.with_name(db_path.name + ".checkpoints") / experiment).resolve()
-    return (Path("lrlbench-checkpoints") / experiment).resolve()
+    if root is None and db_path is not None:
+        base = db_path.with_name(db_path.name + ".checkpoints").resolve()
+    else:
+        base = ((root or Path("lrlbench-checkpoints")) / database_id).resolve()
+    folder = (base / check_experiment_name(experiment)).resolve()
+    if folder.parent != base:
+        raise UserError(f"experiment name {experiment!r} would put checkpoints outside {base}")
+    return folder
 
 
-def _open(url: str) -> Store:
-    """`lrlbench.db.open_store` (the schema created if the database is empty), its one-line
-    errors as UserErrors."""
+def _open(url: str, *, create: bool = True, writable: bool = True) -> Store:
+    """`lrlbench.db.open_store`, its one-line errors as UserErrors: create (run) makes the
+    schema in an empty database; otherwise a missing or empty one is refused unchanged."""
     from lrlbench.db import StoreError, open_store
 
     try:
-        return open_store(url)
+        return open_store(url, create=create, writable=writable)
     except StoreError as e:
+        raise UserError(str(e)) from None
+
+
+def _check_resources(protocol: Protocol, n_tasks: int, workers: int) -> None:
+    from lrlbench.runner.experiment import ExperimentError, check_resources
+
+    try:
+        check_resources(protocol, n_tasks, workers)
+    except ExperimentError as e:
         raise UserError(str(e)) from None
 
 
@@ -103,7 +127,14 @@ def run(
     cpus_per_job: CpusPerJobOption = 1,
     checkpoints: CheckpointDirOption = None,
 ) -> None:
-    """Run (method × order × seed) jobs; running the same command again adds nothing."""
+    """Run (method × order × seed) jobs; running the same command again adds nothing.
+
+    Exit codes (also of resume): 0 every job of the grid finished; 2 refused before anything
+    was written or started (a bad value or database); 3 some job failed (`lrlbench status`
+    shows why; `resume --retry-failed` reruns it); 4 incomplete: workers died and left jobs
+    unfinished (`lrlbench resume`); 5 the database was deleted, replaced or could not be
+    written, so the run stopped; 130 interrupted (`lrlbench resume` continues).
+    """
     from lrlbench.runner.experiment import (
         ExperimentError,
         Grid,
@@ -115,6 +146,9 @@ def run(
     )
 
     launch = Launch.check(executor, ray_address, cpus_per_job, workers, checkpoints)
+    check_lease(lease_seconds)
+    if experiment is not None:
+        check_experiment_name(experiment)
     s = load_suite_or_fail(suite)
     presets = load_presets()
     if preset not in presets:
@@ -133,6 +167,8 @@ def run(
     except ExperimentError as e:
         raise UserError(str(e)) from None
     url = db_url(db)
+    _check_resources(protocol, max(map(len, grid.orders.values())),
+                     launch.workers_for(len(grid.jobs())))
     with launch.connect(url) as cluster:
         store = _open(url)
         name = experiment or f"{preset}-{protocol.config_hash()[:8]}"
@@ -167,8 +203,9 @@ def resume(
     from lrlbench.runner.experiment import ExperimentError, Protocol
 
     launch = Launch.check(executor, ray_address, cpus_per_job, workers, checkpoints)
+    check_lease(lease_seconds)
     url = db_url(db)
-    store = _open(url)
+    store = _open(url, create=False)
     found = _named_experiment(store, experiment)
     name, exp_id, stored = found.name, found.id, found.config
     suite_path = stored["suite"]["path"]
@@ -183,6 +220,9 @@ def resume(
                         f"(suite file {suite_path} or lrlbench defaults); resume with --force "
                         "to continue with the new ones")
     _check_code(store, exp_id, name, require_same_code)
+    jobs = store.jobs(exp_id)
+    _check_resources(protocol, max((len(j.order) for j in jobs), default=1),
+                     launch.workers_for(len(jobs)))
     if retry_failed:
         console.print(f"{store.retry_failed(exp_id)} failed job(s) back to pending")
     for job in store.jobs(exp_id):
@@ -237,80 +277,46 @@ def _experiment(store: Store, name: str, protocol: Protocol, force: bool) -> int
                         "--experiment name") from None
 
 
-@dataclass(frozen=True)
-class Launch:
-    """How to run the jobs: which executor, where, how many at once, with how many cores."""
-
-    executor: str
-    ray_address: str | None
-    cpus_per_job: int
-    workers: int | None
-    checkpoints: Path | None
-
-    @classmethod
-    def check(cls, executor: str, ray_address: str | None, cpus_per_job: int,
-              workers: int | None, checkpoints: Path | None) -> Launch:
-        if executor not in EXECUTORS:
-            raise UserError(f"unknown executor {executor!r}; valid: {', '.join(EXECUTORS)}")
-        if ray_address is not None and executor != "ray":
-            raise UserError("--ray-address needs --executor ray")
-        if cpus_per_job <= 0:
-            raise UserError(f"--cpus-per-job must be > 0, got {cpus_per_job}")
-        if workers is not None and workers <= 0:
-            raise UserError(f"--workers must be > 0, got {workers}")
-        if workers is not None and ray_address is not None:
-            raise UserError("--workers applies to a local Ray instance or pool; a Ray cluster "
-                            "(--ray-address) runs as many jobs as it has CPUs")
-        return cls(executor, ray_address, cpus_per_job, workers, checkpoints)
-
-    @property
-    def n_workers(self) -> int:
-        return self.workers or max(1, (os.cpu_count() or 1) // self.cpus_per_job)
-
-    @contextmanager
-    def connect(self, url: str) -> Iterator[RayCluster | None]:
-        """The Ray cluster to run on (refused here, before anything is written, if it cannot
-        reach the database), or None for the local pool."""
-        if self.executor != "ray":
-            yield None
-            return
-        from lrlbench.runner.ray_executor import RayCluster, RayExecutorError
-
-        try:
-            cluster = RayCluster(url, self.ray_address, None if self.ray_address
-                                 else self.n_workers * self.cpus_per_job)
-        except RayExecutorError as e:
-            raise UserError(str(e)) from None
-        with cluster:
-            yield cluster
-
-
 def _execute(store: Store, url: str, exp_id: int, name: str, protocol: Protocol,
              launch: Launch, cluster: RayCluster | None) -> None:
     from lrlbench.db import JobState
+    from lrlbench.runner.executor import EXIT_CODES, outcome, run_local
 
-    unfinished = [j for j in store.jobs(exp_id) if j.state in (JobState.PENDING,
-                                                                JobState.RUNNING)]
+    jobs = store.jobs(exp_id)
+    unfinished = [j for j in jobs if j.state in (JobState.PENDING, JobState.RUNNING)]
     if not unfinished:
         console.print("nothing to do: every job of this experiment has finished")
         _summary(store, exp_id)
-        return
-    checkpoints = checkpoint_dir(url, name, launch.checkpoints)
-    if cluster is None:
-        from lrlbench.runner.executor import run_local
+        raise typer.Exit(EXIT_CODES[outcome(jobs, interrupted=False)])  # 3 if some failed
 
-        outcome = run_local(url, exp_id, protocol, checkpoints,
-                            min(launch.n_workers, len(unfinished)), console,
-                            threads=launch.cpus_per_job)
+    pinned = store.pin()
+    checkpoints = checkpoint_dir(url, name, pinned.database_id, launch.checkpoints)
+    launch.note_capped(len(unfinished))
+    if cluster is None:
+        result = run_local(url, exp_id, protocol, checkpoints,
+                            launch.workers_for(len(unfinished)), console,
+                            threads=launch.cpus_per_job, pinned=pinned)
     else:
-        outcome = cluster.run(url, exp_id, protocol, checkpoints, [j.id for j in unfinished],
-                              console, cpus_per_job=launch.cpus_per_job)
+        result = cluster.run(url, exp_id, protocol, checkpoints, [j.id for j in unfinished],
+                              console, cpus_per_job=launch.cpus_per_job, pinned=pinned)
+    if result == "store lost":
+        # Leave without reading (that could create an empty file at its path) or closing its
+        # connections: SQLite checkpoints on close, and an immutable -shm raises SIGBUS.
+        sys.stdout.flush()
+        os._exit(EXIT_CODES[result])
     _summary(store, exp_id)
-    if outcome == "interrupted":
-        console.print(f"[yellow]stopped; continue with:[/] lrlbench resume --experiment {name}"
-                      + ("" if url == db_url(DEFAULT_DB) else f" --db {store.display_url}"),
-                      highlight=False)
-        raise typer.Exit(130)
+    again = f"lrlbench resume --experiment {name}" + (
+        "" if url == db_url(DEFAULT_DB) else f" --db {store.display_url}")
+    if result == "interrupted":
+        console.print(f"[yellow]stopped; continue with:[/] {again}", highlight=False)
+    elif result == "incomplete":
+        console.print(f"[red]incomplete:[/] jobs were left unfinished (a worker died); "
+                      f"continue with: {again}", highlight=False)
+    elif result == "failed":
+        console.print(f"[red]some jobs failed[/] (lrlbench status shows why); rerun them with: "
+                      f"{again} --retry-failed", highlight=False)
+    if EXIT_CODES[result]:
+        raise typer.Exit(EXIT_CODES[result])
 
 
 def _summary(store: Store, exp_id: int) -> None:
@@ -322,6 +328,13 @@ def _summary(store: Store, exp_id: int) -> None:
     console.print(", ".join(f"{v} {k.value}" for k, v in counts.items() if v) or "no jobs")
 
 
+# status's columns: (header, priority when the terminal is narrow: 0 never dropped, highest
+# first); method, state, revision and error are never cut short
+STATUS_COLUMNS = (("job", 0), ("method", 0), ("order", 2), ("seed", 1), ("state", 0),
+                  ("revision", 0), ("task", 1), ("step", 3), ("steps/s", 4), ("ETA", 2),
+                  ("heartbeat", 3), ("error", 0))
+
+
 def status(
     experiment: ExperimentOption = None,
     db: DbOption = DEFAULT_DB,
@@ -330,33 +343,45 @@ def status(
 
     A job's revision is that of the attempt that finished it (while unfinished, of its latest
     claim): short sha, `+dirty` for an uncommitted tree, 'unknown' before lrlbench recorded it.
+    The table fits the terminal by leaving out low-priority columns (named under it).
     """
-    from lrlbench.db import JobState
+    from rich import box
 
-    store = _open(db_url(db))
+    from lrlbench.report.render import Column, fitted
+    from lrlbench.runner.display import worker_liveness
+
+    store = _open(db_url(db), create=False, writable=False)
     found = _named_experiment(store, experiment)
-    steps = found.steps_per_task
-    table = Table(title=f"experiment {found.name}")
-    for col in ("job", "method", "order", "seed", "state", "revision", "task", "step", "steps/s",
-                "ETA", "heartbeat", "error"):
-        table.add_column(col)
     provenance = {j.id: j.provenance for j in store.result_jobs(found.id)}
     now = store.now()  # heartbeats were stamped on this clock, whichever host wrote them
-    for j in store.jobs(found.id):
-        k = len(j.order)
-        total = steps * k
-        eta = "-"
-        if j.state == JobState.RUNNING and j.steps_per_s:
-            eta = f"{(total - (j.step or 0)) / j.steps_per_s / 60:.0f} min"
-        beat = "-"
-        if j.heartbeat_at is not None:
-            beat = f"{(now - j.heartbeat_at).total_seconds():.0f} s ago"
-        error = (j.error or "").splitlines()[0][:60] if j.error else ""
-        prov = provenance.get(j.id)
-        table.add_row(str(j.id), j.method, j.order_id, str(j.seed), j.state.value,
-                      "-" if prov is None else prov.revision,
-                      f"{min(j.task_index + 1, k)}/{k}" if j.state != JobState.PENDING
-                      else f"0/{k}",
-                      str(j.step or 0), f"{j.steps_per_s or 0:.0f}", eta, beat, error)
-    console.print(table)
+    jobs = store.jobs(found.id)
+    rows = [_status_row(j, found.steps_per_task, now, provenance.get(j.id)) for j in jobs]
+    notes = [f"job {j.id}: {note}" for j in jobs if (note := worker_liveness(j, now))]
+    if any(j.error and "\n" in j.error.strip() for j in jobs):
+        notes.append("error: the first line of each message (the whole traceback is in the "
+                     "database's jobs.error)")
+    columns = [Column(h, p, "right" if h in ("job", "seed", "step", "steps/s") else "left",
+                   wrap=h == "error") for h, p in STATUS_COLUMNS]
+    console.print(fitted(f"experiment {found.name}", columns, [(None, rows)], notes,
+                         console.width, hint="a wider terminal shows them, e.g. COLUMNS=200",
+                         borders=box.HEAVY_HEAD))
     _summary(store, found.id)
+
+
+def _status_row(j: JobRow, steps: int, now: datetime, prov: AttemptProvenance | None
+                ) -> list[str]:
+    """One job's cells, in STATUS_COLUMNS' order."""
+    from lrlbench.db import JobState
+
+    k = len(j.order)
+    eta = "-"
+    if j.state == JobState.RUNNING and j.steps_per_s:
+        eta = f"{(steps * k - (j.step or 0)) / j.steps_per_s / 60:.0f} min"
+    beat = "-"
+    if j.heartbeat_at is not None:
+        beat = f"{(now - j.heartbeat_at).total_seconds():.0f} s ago"
+    task = f"{min(j.task_index + 1, k)}/{k}" if j.state != JobState.PENDING else f"0/{k}"
+    return [str(j.id), j.method, j.order_id, str(j.seed), j.state.value,
+            "-" if prov is None else prov.revision, task, str(j.step or 0),
+            f"{j.steps_per_s or 0:.0f}", eta, beat,
+            j.error.strip().splitlines()[0] if j.error and j.error.strip() else ""]

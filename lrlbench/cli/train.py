@@ -97,6 +97,9 @@ class CurveSink:
     def save_checkpoint(self, state: dict[str, Any]) -> None:
         pass
 
+    def write_drift(self, rows: Sequence[Any]) -> None:
+        pass  # one task: nothing for its policy to drift across
+
     def on_episode(self, task_index: int, progress: TaskProgress, global_step: int) -> None:
         self.last_return = progress.episode_return
         self.on_progress(global_step, None)

@@ -11,6 +11,7 @@ from datetime import UTC, datetime
 from enum import StrEnum
 
 from sqlalchemy import (
+    BigInteger,
     DateTime,
     Dialect,
     Enum,
@@ -25,13 +26,14 @@ from sqlalchemy import (
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 # Bump with every migration in lrlbench/db/migrations/versions (revision "000N" is schema N).
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 # The natural keys; the stores' on-conflict clauses name the same columns.
 JOB_KEY = ("experiment_id", "method", "order_id", "seed")
 EVALUATION_KEY = ("job_id", "kind", "trained_task_index", "global_step", "eval_task_index")
 TRAIN_LOG_KEY = ("job_id", "global_step")
 ATTEMPT_KEY = ("job_id", "attempt")
+DRIFT_KEY = ("job_id", "task_index")
 
 
 class JobState(StrEnum):
@@ -122,6 +124,9 @@ class Job(Base):
     steps_per_s: Mapped[float | None] = mapped_column(Float)  # None until the first heartbeat
     checkpoint: Mapped[str | None] = mapped_column(Text)
     error: Mapped[str | None] = mapped_column(Text)  # message + traceback of the last failure
+    # Schema 4: bytes the method keeps at the end of the sequence (memories, anchors, Fisher,
+    # extra parameters: `Method.memory_bytes`), set when the job is done.
+    method_bytes: Mapped[int | None] = mapped_column(BigInteger)
 
 
 class Evaluation(Base):
@@ -180,3 +185,23 @@ class Attempt(Base):
     cpu: Mapped[str | None] = mapped_column(String(255))
     device: Mapped[str | None] = mapped_column(String(32))
     precision: Mapped[str | None] = mapped_column(String(16))
+    # Schema 4: what the attempt cost, set when it ends (NULL: it died, or before schema 4).
+    wall_s: Mapped[float | None] = mapped_column(Float)
+    env_steps: Mapped[int | None]  # environment steps this attempt took
+    peak_rss_bytes: Mapped[int | None] = mapped_column(BigInteger)
+
+
+class PolicyDrift(Base):
+    """Schema 4: how far task j's policy moved from the end of task j to the end of the
+    sequence, on fixed states of task j (`lrlbench.runner.drift`)."""
+
+    __tablename__ = "policy_drift"
+    __table_args__ = (UniqueConstraint(*DRIFT_KEY, name="uq_policy_drift_key"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id"))
+    task_index: Mapped[int]
+    task_id: Mapped[str] = mapped_column(String(64))
+    kl: Mapped[float] = mapped_column(Float)
+    action_distance: Mapped[float] = mapped_column(Float)
+    n_states: Mapped[int]

@@ -21,11 +21,13 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import ColumnElement, Insert, and_, insert, or_, select, update
+from sqlalchemy import ColumnElement, Insert, and_, func, insert, or_, select, update
 from sqlalchemy.engine import Row
 
 from lrlbench.db.connection import Database, SQLNow
+from lrlbench.db.errors import IncompleteJobError
 from lrlbench.db.models import (
+    DRIFT_KEY,
     EVALUATION_KEY,
     JOB_KEY,
     TRAIN_LOG_KEY,
@@ -35,6 +37,7 @@ from lrlbench.db.models import (
     Experiment,
     Job,
     JobState,
+    PolicyDrift,
     TrainLog,
 )
 from lrlbench.db.provenance import AttemptProvenance
@@ -189,11 +192,35 @@ def set_checkpoint(db: Database, job_id: int, attempt: int, path: str | Path) ->
     return _fenced_update(db, job_id, attempt, checkpoint=str(path), heartbeat_at=db.sql_now())
 
 
-def finish_job(db: Database, job_id: int, attempt: int, *, error: str | None = None) -> bool:
-    """Mark the job done, or failed with `error` (message and traceback)."""
-    return _fenced_update(db, job_id, attempt,
-                          state=JobState.DONE if error is None else JobState.FAILED,
-                          error=error, finished_at=db.sql_now(), lease_expires_at=None)
+def finish_job(db: Database, job_id: int, attempt: int, *, error: str | None = None,
+               rows: int | None = None, method_bytes: int | None = None) -> bool:
+    """Mark the job failed with `error` (message and traceback), or done: only if its
+    rows×K final evaluations are stored (`rows`: its p matrix's rows, K for a lifelong run of
+    K tasks, 1 for a joint multi-task job), else it is marked failed saying so and
+    IncompleteJobError is raised (a job marked done is never rerun, so a missing p[i, j]
+    would stay missing)."""
+    ended = {"finished_at": db.sql_now(), "lease_expires_at": None}
+    if error is not None:
+        return _fenced_update(db, job_id, attempt, state=JobState.FAILED, error=error, **ended)
+    with db.engine.begin() as conn:
+        order = conn.scalar(select(Job.order_json).where(_held(job_id, attempt)))
+        if order is None:
+            return False
+        k = len(json.loads(order))
+        n = k if rows is None else rows
+        cells = (select(Evaluation.trained_task_index, Evaluation.eval_task_index)
+                 .where(Evaluation.job_id == job_id, Evaluation.kind == EvalKind.FINAL,
+                        Evaluation.trained_task_index.between(0, n - 1),
+                        Evaluation.eval_task_index.between(0, k - 1)).distinct().subquery())
+        stored = conn.scalar(select(func.count()).select_from(cells))
+        missing = (f"job {job_id} ended with {stored} of its {n}×{k} final evaluations stored; "
+                   "marked failed (`lrlbench resume --retry-failed` runs it again)")
+        conn.execute(update(Job).where(_held(job_id, attempt)).values(
+            state=JobState.DONE if stored == n * k else JobState.FAILED,
+            error=None if stored == n * k else missing, method_bytes=method_bytes, **ended))
+    if stored != n * k:
+        raise IncompleteJobError(missing)
+    return True
 
 
 def release_job(db: Database, job_id: int, attempt: int) -> bool:
@@ -217,6 +244,24 @@ def write_evaluations(db: Database, job_id: int, attempt: int, rows: Sequence[Ev
     return _fenced_insert(db, job_id, attempt, db.insert(Evaluation).values(created_at=now)
                           .on_conflict_do_nothing(index_elements=list(EVALUATION_KEY)),
                           values, now)
+
+
+def write_drift(db: Database, job_id: int, attempt: int, rows: Sequence[Any]) -> bool:
+    """Like `write_evaluations`, for each past task's policy drift (`runner.drift.DriftRow`:
+    task_index, task_id, kl, action_distance, n_states)."""
+    values = [{**asdict(r), "job_id": job_id} for r in rows]
+    return _fenced_insert(db, job_id, attempt, db.insert(PolicyDrift)
+                          .on_conflict_do_nothing(index_elements=list(DRIFT_KEY)),
+                          values, db.sql_now())
+
+
+def end_attempt(db: Database, job_id: int, attempt: int, *, wall_s: float, env_steps: int,
+                peak_rss_bytes: int) -> None:
+    """What this attempt cost, on its own `attempts` row (whatever became of the job): a
+    resumed job's wall time is the sum over its attempts, its memory their maximum."""
+    with db.engine.begin() as conn:
+        conn.execute(update(Attempt).where(Attempt.job_id == job_id, Attempt.attempt == attempt)
+                     .values(wall_s=wall_s, env_steps=env_steps, peak_rss_bytes=peak_rss_bytes))
 
 
 def write_train_log(db: Database, job_id: int, attempt: int, rows: Sequence[TrainRow]) -> bool:

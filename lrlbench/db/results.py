@@ -25,7 +25,15 @@ from sqlalchemy import Connection, Select, String, and_, func, select, type_coer
 
 from lrlbench.db.connection import Database
 from lrlbench.db.experiments import ExperimentRow, find_experiment
-from lrlbench.db.models import Attempt, EvalKind, Evaluation, Job, JobState, TrainLog
+from lrlbench.db.models import (
+    Attempt,
+    EvalKind,
+    Evaluation,
+    Job,
+    JobState,
+    PolicyDrift,
+    TrainLog,
+)
 from lrlbench.db.provenance import AttemptProvenance
 from lrlbench.db.queue import PROVENANCE_COLUMNS, EvalRow, TrainRow
 
@@ -54,6 +62,25 @@ class ResultJob:
     seed: int
     state: JobState
     provenance: AttemptProvenance | None
+    cost: JobCost
+    drift: tuple[tuple[int, float, float], ...] = ()
+    """(task index, KL, action distance) of each past task's policy (`runner.drift`)."""
+
+
+@dataclass(frozen=True)
+class JobCost:
+    """What a job cost over all its attempts (schema 4; None: unknown, e.g. still running or
+    run before schema 4): wall time and environment steps summed over the attempts that
+    recorded them, peak resident memory their maximum, and the bytes the method keeps."""
+
+    wall_s: float | None
+    env_steps: int | None
+    peak_rss_bytes: int | None
+    method_bytes: int | None
+
+    @property
+    def steps_per_s(self) -> float | None:
+        return self.env_steps / self.wall_s if self.wall_s and self.env_steps else None
 
 
 @dataclass(frozen=True)
@@ -168,12 +195,31 @@ def _jobs(conn: Connection, experiment_id: int) -> list[ResultJob]:
     so the attempt that wrote the job's final state is the one numbered so."""
     columns = [getattr(Attempt, c) for c in PROVENANCE_COLUMNS]
     stmt = (select(Job.id, Job.method, Job.order_id, Job.order_json, Job.seed, Job.state,
-                   Job.attempt, *columns)
+                   Job.method_bytes, Job.attempt, *columns)
             .outerjoin(Attempt, and_(Attempt.job_id == Job.id, Attempt.attempt == Job.attempt))
             .where(Job.experiment_id == experiment_id).order_by(Job.id))
-    return [ResultJob(r.id, r.method, r.order_id, tuple(json.loads(r.order_json)), r.seed,
-                      r.state, AttemptProvenance(*r[7:]) if r.attempt else None)
-            for r in conn.execute(stmt)]
+    mine = Attempt.job_id.in_(select(Job.id).where(Job.experiment_id == experiment_id))
+    costs = {r.job_id: r for r in conn.execute(
+        select(Attempt.job_id, func.sum(Attempt.wall_s).label("wall_s"),
+               func.sum(Attempt.env_steps).label("env_steps"),
+               func.max(Attempt.peak_rss_bytes).label("peak_rss"))
+        .where(mine).group_by(Attempt.job_id))}
+    drift: dict[int, list[tuple[int, float, float]]] = {}
+    for d in conn.execute(select(PolicyDrift.job_id, PolicyDrift.task_index, PolicyDrift.kl,
+                                 PolicyDrift.action_distance)
+                          .where(PolicyDrift.job_id.in_(select(Job.id).where(
+                              Job.experiment_id == experiment_id)))
+                          .order_by(PolicyDrift.job_id, PolicyDrift.task_index)):
+        drift.setdefault(d.job_id, []).append((d.task_index, d.kl, d.action_distance))
+    jobs = []
+    for r in conn.execute(stmt):
+        c = costs.get(r.id)
+        cost = JobCost(c.wall_s if c else None, c.env_steps if c else None,
+                       c.peak_rss if c else None, r.method_bytes)
+        jobs.append(ResultJob(r.id, r.method, r.order_id, tuple(json.loads(r.order_json)),
+                              r.seed, r.state, AttemptProvenance(*r[8:]) if r.attempt else None,
+                              cost, tuple(drift.get(r.id, ()))))
+    return jobs
 
 
 def _of_experiment(experiment_id: int) -> Any:

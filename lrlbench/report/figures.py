@@ -20,6 +20,7 @@ setups) are written under each figure.
 The multitask upper bound (trained on all tasks at once) appears in Figs. 2 and 4; Fig. 3 and
 the matrix leave it out, as it has no task-by-task training axis.
 
+- profiles (`comparisons.figure_profiles`): rliable's performance profiles, ± 95 % CI band.
 - matrix (`figure_matrix`): a heatmap of the mean p[i, j] per method for one order, values
   printed in the cells while there are at most 400 cells in all (up to four methods at
   K = 10); cells not evaluated yet are grey.
@@ -42,7 +43,7 @@ from matplotlib.ticker import FuncFormatter
 
 from lrlbench.report.frames import MULTITASK, REFERENCES, ReportError, Results
 
-FIGURES = ("2", "3", "4", "matrix", "learning")  # the CLI's --fig
+FIGURES = ("2", "3", "4", "matrix", "learning", "drift", "profiles")  # the CLI's --fig
 SUFFIXES = (".png", ".svg", ".pdf")
 NOTE_GID = "lrlbench-note"
 BULLET = "• "
@@ -349,10 +350,18 @@ def figure(name: str, results: Results, methods: Sequence[str] | None = None,
     """The figure the CLI's `--fig NAME` draws. `order_id` restricts Figs. 2 and 4 to one order
     and chooses the order of Fig. 3 and the matrix (default: the experiment's first). Under it,
     a note when its jobs were computed by mixed code or setups; strict: a ReportError."""
-    if name == "learning":  # its module draws with this one's helpers
+    if name == "learning":  # these modules draw with this one's helpers
         from lrlbench.report.learning import figure_learning
 
         return figure_learning(results, threshold)
+    if name == "drift":
+        from lrlbench.report.drift import figure_drift
+
+        return figure_drift(results, methods, order_id, strict=strict)
+    if name == "profiles":
+        from lrlbench.report.comparisons import figure_profiles
+
+        return figure_profiles(results, methods, order_id, strict=strict, threshold=threshold)
     draw = dict(zip(FIGURES[:4], (figure_final_per_task, figure_curves, figure_orders,
                                   figure_matrix), strict=True)).get(name)
     if draw is None:

@@ -30,7 +30,7 @@ import pandas as pd
 
 from lrlbench.db import JobState, StoreError, open_store
 from lrlbench.db.provenance import mixture_note
-from lrlbench.db.results import Curves, Finals, read_results
+from lrlbench.db.results import Curves, Finals, ResultJob, read_results
 
 REFERENCES = ("oracle", "random")  # the upper and lower references of Fig. 2
 UNREGISTERED = "other"  # the category of a method this lrlbench no longer registers
@@ -276,9 +276,29 @@ def load_results(url: str, experiment: str | None = None, *, periodic: bool = Tr
         "complete": (np.array([j.state == JobState.DONE for j in read.jobs], bool)
                      & (read.finals.written.sum(axis=(1, 2)) == expected)),
         "provenance": [j.provenance for j in read.jobs],
+        "drift": [j.drift for j in read.jobs],
+        **_costs_and_drift(read.jobs),
     }, index=pd.Index(read.finals.job_ids, name="job_id"))
     return Results(read.experiment.name, read.experiment.steps_per_task, categories, jobs,
                    read.finals, read.curves, read.experiment.config, read.experiment.config_hash)
+
+
+def _costs_and_drift(jobs: Sequence[ResultJob]) -> dict[str, np.ndarray]:
+    """Per job (NaN: unknown): wall hours and steps/s over its attempts, peak RSS (GiB), the
+    method's kept bytes (MiB), and its past tasks' mean policy drift (KL, action distance)."""
+    def value(x: float | None, scale: float = 1.0) -> float:
+        return np.nan if x is None else x / scale
+
+    return {
+        "wall_h": np.array([value(j.cost.wall_s, 3600.0) for j in jobs]),
+        "steps_per_s": np.array([value(j.cost.steps_per_s) for j in jobs]),
+        "rss_gib": np.array([value(j.cost.peak_rss_bytes, 2.0**30) for j in jobs]),
+        "memory_mib": np.array([value(j.cost.method_bytes, 2.0**20) for j in jobs]),
+        "drift_kl": np.array([np.mean([kl for _, kl, _ in j.drift]) if j.drift else np.nan
+                              for j in jobs]),
+        "drift_action": np.array([np.mean([a for _, _, a in j.drift]) if j.drift else np.nan
+                                  for j in jobs]),
+    }
 
 
 def _categories(methods: Sequence[str]) -> tuple[tuple[str, ...], dict[str, str]]:

@@ -29,29 +29,35 @@ WIDE = 10_000  # a width nothing reaches, to measure a table unconstrained
 
 @dataclass(frozen=True)
 class Column:
-    """A column's header, alignment and priority (0: always shown; higher: dropped first)."""
+    """A column's header, alignment and priority (0: always shown; higher: dropped first).
+    `wrap`: a priority-0 column whose cells may fold at their spaces (an error message)
+    rather than widen the table past the terminal."""
 
     header: str
     priority: int = 1
     justify: str = "right"
+    wrap: bool = False
 
 
 def fitted(title: str, columns: Sequence[Column],
            sections: Sequence[tuple[str | None, Sequence[Sequence[str]]]],
-           notes: Sequence[str], width: int) -> Table:
+           notes: Sequence[str], width: int,
+           hint: str = "a wider terminal, --format md/csv or --out shows them",
+           borders: box.Box = box.SIMPLE_HEAD) -> Table:
     """A table of `sections` (an optional bold heading row, then rows of cells, one per
-    column) no wider than `width` where dropping columns can make it so."""
+    column) no wider than `width` where dropping columns can make it so; `hint` says in the
+    note how to see the dropped columns, `borders` is the rich box (status keeps its
+    column rules)."""
     shown = list(range(len(columns)))
     droppable = sorted((c for c in shown if columns[c].priority > 0),
                        key=lambda c: (-columns[c].priority, -c))
     console = Console(width=WIDE, color_system=None)
-    table = _build(title, columns, shown, sections, notes)
+    table = _build(title, columns, shown, sections, notes, borders)
     while droppable and _narrowest(console, table) > width:
         shown.remove(droppable.pop(0))
         left_out = [columns[c].header for c in range(len(columns)) if c not in shown]
-        note = (f"left out to fit {width} columns: {', '.join(left_out)} (a wider terminal, "
-                f"--format md/csv or --out shows them)")
-        table = _build(title, columns, shown, sections, [*notes, note])
+        note = f"left out to fit {width} columns: {', '.join(left_out)} ({hint})"
+        table = _build(title, columns, shown, sections, [*notes, note], borders)
     return table
 
 
@@ -62,13 +68,13 @@ def _narrowest(console: Console, table: Table) -> int:
 
 def _build(title: str, columns: Sequence[Column], shown: list[int],
            sections: Sequence[tuple[str | None, Sequence[Sequence[str]]]],
-           notes: Sequence[str]) -> Table:
-    out = Table(title=title, caption="\n".join(notes) or None, box=box.SIMPLE_HEAD,
+           notes: Sequence[str], borders: box.Box) -> Table:
+    out = Table(title=title, caption="\n".join(notes) or None, box=borders,
                 caption_justify="left")
     for c in shown:
         column = columns[c]
         out.add_column(column.header, justify=column.justify,  # type: ignore[arg-type]
-                       no_wrap=column.priority == 0, overflow="fold")
+                       no_wrap=column.priority == 0 and not column.wrap, overflow="fold")
     for n, (heading, rows) in enumerate(sections):
         if n:
             out.add_section()

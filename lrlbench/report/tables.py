@@ -34,7 +34,10 @@ FORMATS = ("rich", "md", "csv", "latex", "json")  # the CLI's --format (rich: `r
 COLUMNS = (("category", "category", 0), ("method", "method", 0), ("P_final", "P final", 1),
            ("P_std", "P std", 2), ("P_best", "P best†", 2), ("IQM", "IQM [95 % CI]", 6),
            ("BWT", "BWT", 3), ("FWT_init", "FWT init", 5), ("FT", "FT (CW)", 3),
-           ("forgetting", "forgetting", 3), ("success", "success", 3), ("runs", "runs", 4))
+           ("forgetting", "forgetting", 3), ("drift_kl", "drift KL", 5),
+           ("success", "success", 3), ("memory_mib", "memory MiB", 6),
+           ("wall_h", "wall h", 7), ("steps_per_s", "steps/s", 7), ("rss_gib", "RSS GiB", 7),
+           ("runs", "runs", 4))
 P_BEST_NOTE = ("† P best: each run's evaluation point with the highest mean return over the K "
                "tasks, chosen post hoc (as the paper's authors chose checkpoints); optimistic, "
                "not a held-out selection")
@@ -63,8 +66,10 @@ class MethodTable:
 
     @property
     def columns(self) -> list[tuple[str, str, int]]:
-        """The displayed columns: FT only when the experiment has reference runs."""
-        return [c for c in COLUMNS if c[0] != "FT" or self.has_ft]
+        """The displayed columns: FT only when the experiment has reference runs; drift and
+        cost only when some run recorded them (schema 4 and later)."""
+        return [c for c in COLUMNS if (c[0] != "FT" or self.has_ft)
+                and (c[0] not in COST_COLUMNS or self.frame[c[0]].notna().any())]
 
 
 def method_table(results: Results, methods: Sequence[str] | None = None,
@@ -100,7 +105,7 @@ def method_table(results: Results, methods: Sequence[str] | None = None,
                      "FWT_init": run.fwt[mine].mean(), "FT": ft[mine].mean(),
                      "forgetting": run.forgetting[mine].mean(),
                      "success": last_success[mine].mean(axis=-1).mean(),
-                     "runs": performance.n})
+                     **_mean_where_known(jobs[mine], COST_COLUMNS), "runs": performance.n})
     rank = {c: n for n, c in enumerate(results.categories)}
     frame = pd.DataFrame(rows)
     frame = (frame.assign(rank=frame.category.map(rank))
@@ -133,6 +138,16 @@ def forgetting_table(results: Results, methods: Sequence[str] | None = None,
     kept = [m for m in complete.methods() if m in wide.index]
     return wide.reindex(index=kept, columns=tasks).assign(
         mean=frame.groupby("method").F.mean().reindex(kept))
+
+
+COST_COLUMNS = ("drift_kl", "memory_mib", "wall_h", "steps_per_s", "rss_gib")
+
+
+def _mean_where_known(jobs: pd.DataFrame, keys: Sequence[str]) -> dict[str, float]:
+    """Each column's mean over the runs that recorded it (NaN if none did: run before
+    schema 4, or a method with no past task to drift)."""
+    return {k: float(np.nanmean(v)) if np.isfinite(v := jobs[k].to_numpy(float)).any()
+            else math.nan for k in keys}
 
 
 def _by_task(last_rows: np.ndarray, task_ids: np.ndarray) -> np.ndarray:

@@ -27,6 +27,8 @@ import torch
 
 from lrlbench.db import EvalRow, TrainRow
 from lrlbench.envs import FlatEnv, Suite, load_flat
+from lrlbench.runner import drift
+from lrlbench.runner.drift import DriftRow
 from lrlbench.runner.loop import TaskProgress, evaluate_task, train_tasks
 from lrlbench.sac.agent import SACAgent
 
@@ -75,6 +77,9 @@ class Sink(Protocol):
 
     def save_checkpoint(self, state: dict[str, Any]) -> None: ...
 
+    def write_drift(self, rows: Sequence[DriftRow]) -> None:
+        """At the end of a lifelong run: each past task's policy drift."""
+
     def on_episode(self, task_index: int, progress: TaskProgress, global_step: int) -> None:
         """After every training episode (progress display, heartbeat, lease checks)."""
 
@@ -85,6 +90,7 @@ class MemorySink:
 
     evaluations: list[EvalRow] = field(default_factory=list)
     train_log: list[TrainRow] = field(default_factory=list)
+    drift: list[DriftRow] = field(default_factory=list)
     checkpoints: list[bytes] = field(default_factory=list)
     """Each checkpoint serialised as `torch.save` wrote it (a copy, not live tensors)."""
 
@@ -93,6 +99,9 @@ class MemorySink:
 
     def write_train_log(self, rows: Sequence[TrainRow]) -> None:
         self.train_log.extend(rows)
+
+    def write_drift(self, rows: Sequence[DriftRow]) -> None:
+        self.drift.extend(rows)
 
     def save_checkpoint(self, state: dict[str, Any]) -> None:
         buffer = io.BytesIO()
@@ -146,6 +155,7 @@ class LifelongRun:
         self.stop = stop if stop is not None else threading.Event()
         self._log: list[TrainRow] = []
         self._stop_seen: float | None = None
+        self._kept: list[dict[str, Any]] = []  # drift snapshots of the tasks trained so far
 
     def run(self, checkpoint: dict[str, Any] | None = None) -> None:
         """Train every task from the start, or from `checkpoint` (a state `save_checkpoint`
@@ -166,9 +176,22 @@ class LifelongRun:
                             on_every=lambda p, i=i: self._during_task(i, p), stop=self.stop)
             self._flush_log()
             self.evaluate_all("final", i)
+            if self._measures_drift:
+                self._kept.append(drift.snapshot(self.agent, i))
             self._checkpoint(i + 1, 0)
             if self.stop.is_set() and i + 1 < len(self.phases):
                 raise Interrupted
+        if self._measures_drift:
+            self.sink.write_drift([
+                drift.DriftRow(j, self.tasks[j].task_id,
+                               *drift.measure(self.agent, self._kept[j], j),
+                               n_states=len(self._kept[j]["obs"]))
+                for j in range(len(self.tasks) - 1)])
+
+    @property
+    def _measures_drift(self) -> bool:
+        """Drift compares a task's policy across later tasks: lifelong runs that train."""
+        return self.agent.method.trains and len(self.phases) > 1
 
     def evaluate_all(self, kind: str, trained: int) -> None:
         """Evaluate every task of the order with the current policy; `trained` is the index of
@@ -226,10 +249,12 @@ class LifelongRun:
     def _checkpoint(self, task_index: int, step: int) -> None:
         self.sink.save_checkpoint({"agent": self.agent.state_dict(), "task_index": task_index,
                                    "step": step,
-                                   "envs": [t.train.get_state() for t in self.tasks]})
+                                   "envs": [t.train.get_state() for t in self.tasks],
+                                   "drift": list(self._kept)})
 
     def _restore(self, state: dict[str, Any]) -> tuple[int, int]:
         self.agent.load_state_dict(state["agent"])
         for task, env_state in zip(self.tasks, state["envs"], strict=True):
             task.train.set_state(env_state)
+        self._kept = list(state["drift"])
         return state["task_index"], state["step"]

@@ -9,6 +9,7 @@ episode boundary.
 from __future__ import annotations
 
 import os
+import resource
 import signal
 import socket
 import sys
@@ -20,12 +21,28 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from lrlbench.db import ClaimedJob, EvalRow, JobState, Store, TrainRow
+from sqlalchemy.exc import DBAPIError
+
+from lrlbench.db import (
+    ClaimedJob,
+    EvalRow,
+    Fingerprint,
+    JobState,
+    Store,
+    StoreError,
+    StoreLostError,
+    TrainRow,
+)
 from lrlbench.envs import FlatEnv
 from lrlbench.runner import checkpoint
+from lrlbench.runner.drift import DriftRow
 from lrlbench.runner.engine import Interrupted, LifelongRun, task_envs
 from lrlbench.runner.experiment import Protocol
 from lrlbench.runner.loop import TaskProgress
+
+STORE_LOST_EXIT = 5
+"""A worker's exit code when the database was deleted, replaced or cannot be written: what it
+would write now is lost, so it stops (the run then exits with the same code)."""
 
 
 class LeaseLost(RuntimeError):
@@ -40,6 +57,8 @@ class Progress:
     step: int = 0
     steps_per_s: float = 0.0
     lost: threading.Event = field(default_factory=threading.Event)
+    store_lost: str | None = None
+    """Why the database cannot be used any more (set with `lost`); None: the lease was lost."""
 
 
 def checkpoint_path(checkpoint_dir: Path, job: ClaimedJob) -> Path:
@@ -62,14 +81,24 @@ def worker_name() -> str:
 
 
 def _heartbeat(url: str, job: ClaimedJob, progress: Progress, lease_s: float,
-               stop: threading.Event) -> None:
+               stop: threading.Event, pinned: Fingerprint | None) -> None:
+    """Renew the lease, and check that the database is still the one the run started in (a
+    deleted SQLite file still takes writes through open connections, all of them lost)."""
     store = Store(url)
     try:
         # Often enough for a live progress display, and well inside the lease.
         while not stop.wait(min(max(lease_s / 4, 0.2), 5.0)):
-            alive = store.heartbeat(job.id, job.attempt, task_index=progress.task_index,
-                                    step=progress.step, steps_per_s=progress.steps_per_s,
-                                    lease_seconds=lease_s)
+            try:
+                if pinned is not None:
+                    store.check_same(pinned)
+                alive = store.heartbeat(job.id, job.attempt, task_index=progress.task_index,
+                                        step=progress.step, steps_per_s=progress.steps_per_s,
+                                        lease_seconds=lease_s)
+            except StoreLostError as e:
+                progress.store_lost = str(e)
+                alive = False
+            except DBAPIError:
+                continue  # the training thread's own writes fail too if this lasts
             if not alive:
                 progress.lost.set()
                 return
@@ -102,23 +131,37 @@ class DatabaseSink:
         self._fenced(self.store.set_checkpoint(self.job.id, self.job.attempt,
                                                str(self.checkpoint_file)))
         previous = self.job.checkpoint
-        if previous and Path(previous) != self.checkpoint_file:
+        if previous and Path(previous) != self.checkpoint_file \
+                and Path(previous).parent == self.checkpoint_file.parent:
             Path(previous).unlink(missing_ok=True)  # the attempt resumed from it; now superseded
 
     def on_episode(self, task_index: int, progress: TaskProgress, global_step: int) -> None:
         if self.progress.lost.is_set():
+            if self.progress.store_lost is not None:
+                raise StoreLostError(self.progress.store_lost)
             raise LeaseLost(f"job {self.job.id} lost its lease")
         elapsed = time.perf_counter() - self._started
         self.progress.task_index, self.progress.step = task_index, global_step
         self.progress.steps_per_s = (global_step - self._steps_at_start) / max(elapsed, 1e-9)
 
-    def finish(self, global_step: int, lease_seconds: float) -> None:
-        """Last heartbeat with the final position, then mark the job done."""
+    def write_drift(self, rows: Sequence[DriftRow]) -> None:
+        self._fenced(self.store.write_drift(self.job.id, self.job.attempt, rows))
+
+    def finish(self, global_step: int, lease_seconds: float, rows: int, method_bytes: int
+               ) -> None:
+        """Last heartbeat with the final position, then mark the job done (`rows`: its p
+        matrix's rows, which the database checks are all stored)."""
         self._fenced(self.store.heartbeat(
             self.job.id, self.job.attempt, task_index=len(self.job.order) - 1,
             step=global_step, steps_per_s=self.progress.steps_per_s,
             lease_seconds=lease_seconds))
-        self._fenced(self.store.finish_job(self.job.id, self.job.attempt))
+        self._fenced(self.store.finish_job(self.job.id, self.job.attempt, rows=rows,
+                                           method_bytes=method_bytes))
+
+
+def peak_rss_bytes() -> int:
+    """This process's peak resident memory so far (a worker's, over the jobs it ran)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux reports KiB
 
 
 def resume_state(job: ClaimedJob, identity: checkpoint.Identity) -> dict[str, Any] | None:
@@ -139,7 +182,8 @@ def resume_state(job: ClaimedJob, identity: checkpoint.Identity) -> dict[str, An
 
 
 def run_job(store: Store, url: str, job: ClaimedJob, protocol: Protocol, checkpoint_dir: Path,
-            stop_requested: threading.Event, identity: checkpoint.Identity) -> None:
+            stop_requested: threading.Event, identity: checkpoint.Identity,
+            pinned: Fingerprint | None = None) -> None:
     """Train one claimed job to the end (or until interrupted / taken over)."""
     from lrlbench.sac.agent import SACAgent
 
@@ -151,49 +195,87 @@ def run_job(store: Store, url: str, job: ClaimedJob, protocol: Protocol, checkpo
                         step=state["agent"]["env_steps"] if state else 0)
     stop_heartbeat = threading.Event()
     beat = threading.Thread(target=_heartbeat, daemon=True,
-                            args=(url, job, progress, protocol.lease_seconds, stop_heartbeat))
+                            args=(url, job, progress, protocol.lease_seconds, stop_heartbeat,
+                                  pinned))
     beat.start()
     sink = DatabaseSink(store, job, identity, checkpoint_path(checkpoint_dir, job), progress)
     try:
-        LifelongRun(agent, tasks, protocol.schedule(), sink, stop_requested,
-                    joint=agent.method.layout == "joint").run(state)
-        sink.finish(agent.env_steps, protocol.lease_seconds)
+        run = LifelongRun(agent, tasks, protocol.schedule(), sink, stop_requested,
+                          joint=agent.method.layout == "joint")
+        started, steps_before = time.perf_counter(), agent.env_steps
+
+        def record_cost() -> None:  # on the attempt's own row, done or interrupted
+            store.end_attempt(job.id, job.attempt, wall_s=time.perf_counter() - started,
+                              env_steps=agent.env_steps - steps_before,
+                              peak_rss_bytes=peak_rss_bytes())
+
+        try:
+            run.run(state)
+        except Interrupted:
+            record_cost()
+            raise
+        record_cost()
+        sink.finish(agent.env_steps, protocol.lease_seconds, rows=len(run.phases),
+                    method_bytes=sum(agent.method.memory_bytes().values()))
     finally:
         stop_heartbeat.set()
 
 
 def run_claimed(store: Store, url: str, experiment_id: int, job: ClaimedJob, protocol: Protocol,
-                checkpoint_dir: Path, stop: threading.Event) -> str:
+                checkpoint_dir: Path, stop: threading.Event,
+                pinned: Fingerprint | None = None) -> str:
     """Run a claimed job and settle it in the database; returns what became of it:
     'done', 'failed' (the error and traceback are stored), 'interrupted' (checkpointed, back
-    to pending) or 'lease lost' (another worker owns it now; nothing more was written)."""
+    to pending) or 'lease lost' (another worker owns it now; nothing more was written).
+    Raises StoreLostError when the database is gone, replaced or cannot record the outcome."""
     try:
-        run_job(store, url, job, protocol, checkpoint_dir, stop,
-                job_identity(store, experiment_id, protocol, job))
-    except Interrupted:
-        store.release_job(job.id, job.attempt)
-        return "interrupted"
-    except LeaseLost:
-        return "lease lost"
-    except Exception as e:
-        store.finish_job(job.id, job.attempt,
-                         error=f"{type(e).__name__}: {e}\n{traceback.format_exc()}")
-        return "failed"
+        try:
+            run_job(store, url, job, protocol, checkpoint_dir, stop,
+                    job_identity(store, experiment_id, protocol, job), pinned)
+        except Interrupted:
+            store.release_job(job.id, job.attempt)
+            return "interrupted"
+        except LeaseLost:
+            return "lease lost"
+        except StoreLostError:
+            raise
+        except Exception as e:
+            store.finish_job(job.id, job.attempt,
+                             error=f"{type(e).__name__}: {e}\n{traceback.format_exc()}")
+            return "failed"
+    except DBAPIError as e:
+        raise StoreLostError(f"{store.display_url} cannot be written "
+                             f"({str(e.orig).strip().splitlines()[0]})") from None
     return "done"
 
 
 def worker_main(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: str,
-                threads: int = 1, poll_s: float = 2.0) -> None:
-    """Process entry point: claim and run jobs until none is pending or running elsewhere."""
+                threads: int = 1, poll_s: float = 2.0, pinned: Fingerprint | None = None
+                ) -> None:
+    """Process entry point: claim and run jobs until none is pending or running elsewhere.
+    A database that is lost or unusable (`StoreLostError`) ends the process with one line on
+    stderr and exit code `STORE_LOST_EXIT`."""
     import torch
 
     torch.set_num_threads(threads)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        _work(url, experiment_id, protocol, Path(checkpoint_dir), stop, poll_s, pinned)
+    except (StoreError, DBAPIError) as e:
+        reason = str(e.orig).strip().splitlines()[0] if isinstance(e, DBAPIError) else str(e)
+        print(f"lrlbench worker {os.getpid()}: {reason}; stopping", file=sys.stderr)
+        sys.exit(STORE_LOST_EXIT)
+
+
+def _work(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: Path,
+          stop: threading.Event, poll_s: float, pinned: Fingerprint | None) -> None:
     store = Store(url)
     name = worker_name()
     while not stop.is_set():
+        if pinned is not None:
+            store.check_same(pinned)
         job = store.claim_job(experiment_id, name, protocol.lease_seconds)
         if job is None:
             states = {j.state for j in store.jobs(experiment_id)}
@@ -201,6 +283,7 @@ def worker_main(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir
                 stop.wait(poll_s)
                 continue
             return
-        outcome = run_claimed(store, url, experiment_id, job, protocol, Path(checkpoint_dir), stop)
+        outcome = run_claimed(store, url, experiment_id, job, protocol, checkpoint_dir, stop,
+                              pinned)
         if outcome == "interrupted":
             return
