@@ -23,7 +23,7 @@ import pytest
 import torch
 from conftest import dump, final_matrices, lrlbench, rows
 
-from lrlbench.db import EvalKind, EvalRow, JobSpec, JobState, Store
+from lrlbench.db import SCHEMA_VERSION, EvalKind, EvalRow, JobSpec, JobState, Store
 from lrlbench.runner import checkpoint
 
 SMOKE = ["--algo", "random", "--preset", "smoke", "--workers", "1"]
@@ -190,7 +190,8 @@ def test_upgrade_refuses_a_hand_edited_schema_row(tmp_path: Path, finished_db: P
         con.execute("update meta set value = '2' where key = 'schema_version'")
     before = dump(f"sqlite:///{db}")
     result = lrlbench("db", "upgrade", "--db", str(db))
-    one_line_error(result, 2, "meta.schema_version says 2 but its tables are those of schema 3")
+    one_line_error(result, 2, f"meta.schema_version says 2 but its tables are those of schema "
+                              f"{SCHEMA_VERSION}")
     assert dump(f"sqlite:///{db}") == before and not list(tmp_path.glob("*.bak"))
 
 

@@ -168,13 +168,12 @@ def test_readme_main_command_works_in_a_fresh_directory(tmp_path):
     assert command[:2] == ["lrlbench", "run"]
     result = lrlbench(*command[1:], cwd=tmp_path, timeout=900)
     assert result.returncode == 0, result.stderr
-    methods = {m for (m,) in rows(tmp_path / "runs.sqlite", "select method from jobs "
-                                                            "where state='done'")}
-    from lrlbench.methods.registry import available
-
-    assert methods == set(available())  # every registered method, the paper's ten included
-    assert methods >= {"oracle", "random", "sac", "l2", "ewc", "agem", "gem", "er", "clos",
-                       "apd"}
+    states = rows(tmp_path / "runs.sqlite", "select method, state from jobs")
+    assert {state for _, state in states} == {"done"}
+    # Every shipped method: the paper's ten, the newer ones and the two references.
+    assert {method for method, _ in states} == {
+        "oracle", "random", "sac", "l2", "ewc", "agem", "gem", "er", "clos", "apd", "mas",
+        "packnet", "clonex", "multitask", "reference"}
 
 
 def test_resume_refuses_a_changed_suite_unless_forced(tmp_path):
