@@ -22,7 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from lrlbench.db.store import Store
+from lrlbench.db import Store
 from lrlbench.runner.experiment import load_presets
 
 CPUS = 2

@@ -21,7 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from lrlbench.db.store import Store
+from lrlbench.db import Store
 
 
 def grid_time(workers: int, jobs: int, steps: int, folder: Path) -> float:
@@ -56,7 +56,7 @@ for _name in ("write_evaluations", "write_train_log", "set_checkpoint", "finish_
 
 
 def db_share(steps: int, folder: Path) -> tuple[float, float]:
-    from lrlbench.db.store import JobSpec
+    from lrlbench.db import JobSpec
     from lrlbench.envs import load_suite
     from lrlbench.runner.experiment import build_protocol, load_presets
     from lrlbench.runner.worker import job_identity, run_job

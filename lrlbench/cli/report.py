@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
+from rich.table import Table
 
 from lrlbench.cli.common import UserError, console, console_err
 from lrlbench.cli.run import DEFAULT_DB, DbOption, db_url
@@ -147,11 +148,8 @@ def _emit(title: str, headers: Sequence[str], cells: list[list[str]], frame: pd.
                    for n, h in enumerate(headers)]
         rich = fitted(title, columns, [(None, cells)], notes,
                       console.width if out is None else 200)
-        if out is None:
-            console.print(rich)
+        if _print_or_write(rich, out):
             return
-        with out.open("w") as f:
-            Console(file=f, width=200, color_system=None).print(rich)
     else:
         text = text_table(title, headers, cells, frame, notes, fmt)
         if out is None:
@@ -189,11 +187,8 @@ def _comparisons(results: Results, methods: list[str] | None, order: str | None,
                for h, p in zip(HEADERS, PRIORITIES, strict=True)]
     rich = fitted(c.title, columns, [(None, s) for s in c.sections], c.notes,
                   console.width if out is None else 200)
-    if out is None:
-        console.print(rich)
+    if _print_or_write(rich, out):
         return
-    with out.open("w") as f:
-        Console(file=f, width=200, color_system=None).print(rich)
     console.print(f"wrote {out} ({len(c.cells)} row(s))", highlight=False, soft_wrap=True)
 
 
@@ -258,3 +253,13 @@ def _figure(results: Results, methods: list[str] | None, order: str | None, name
     note = figure_note(drawn)
     if note:
         console.print(f"note: {note}", highlight=False, soft_wrap=True)
+
+
+def _print_or_write(rich: Table, out: Path | None) -> bool:
+    """Print a terminal table (True: nothing more to say), or write it 200 columns wide."""
+    if out is None:
+        console.print(rich)
+        return True
+    with out.open("w") as f:
+        Console(file=f, width=200, color_system=None).print(rich)
+    return False

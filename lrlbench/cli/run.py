@@ -267,7 +267,7 @@ def _check_code(store: Store, exp_id: int, name: str, refuse: bool) -> None:
 
 
 def _experiment(store: Store, name: str, protocol: Protocol, force: bool) -> int:
-    from lrlbench.db.store import ConfigMismatchError
+    from lrlbench.db import ConfigMismatchError
 
     try:
         return store.get_or_create_experiment(name, protocol.to_dict(), force=force,

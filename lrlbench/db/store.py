@@ -4,7 +4,6 @@ modules that own each concern: `connection` (URL, engine, SQLite, clock, what a 
 and `results` (what the jobs computed). Create one Store per process (never share one across
 fork/spawn); its methods keep the names and signatures the runner calls.
 
-The dataclasses and errors are importable from here, as they always were.
 """
 
 from __future__ import annotations
@@ -12,41 +11,11 @@ from __future__ import annotations
 from typing import Any
 
 from lrlbench.db import experiments, queue, results, schema
-from lrlbench.db.connection import Database, Fingerprint, database_url, sqlite_file
+from lrlbench.db.connection import Database, database_url, sqlite_file
 from lrlbench.db.errors import (
-    ConfigMismatchError,
     DatabaseError,
-    IncompleteJobError,
     StoreError,
-    StoreLostError,
-    UnknownExperimentError,
 )
-from lrlbench.db.experiments import ExperimentRow
-from lrlbench.db.provenance import AttemptProvenance, Provenance
-from lrlbench.db.queue import AttemptRow, ClaimedJob, EvalRow, JobRow, JobSpec, TrainRow
-from lrlbench.db.results import StoredEvaluation
-
-__all__ = [
-    "AttemptProvenance",
-    "AttemptRow",
-    "ClaimedJob",
-    "ConfigMismatchError",
-    "DatabaseError",
-    "EvalRow",
-    "ExperimentRow",
-    "Fingerprint",
-    "IncompleteJobError",
-    "JobRow",
-    "JobSpec",
-    "Provenance",
-    "Store",
-    "StoreError",
-    "StoreLostError",
-    "StoredEvaluation",
-    "TrainRow",
-    "UnknownExperimentError",
-    "open_store",
-]
 
 
 class Store(Database):

@@ -18,22 +18,14 @@ import sys
 import tempfile
 from pathlib import Path
 
+from lrlbench.db.provenance import cpu_model
+
 HERE = Path(__file__).parent
 METHODS = ["oracle", "random", "sac", "l2", "ewc", "agem", "gem", "er", "clos", "apd"]
 RUN = ["run", *[a for m in METHODS for a in ("--algo", m)], "--preset", "smoke",
        "--workers", "2", "--experiment", "reference"]
 TRAIN = ["train", "--task", "T3", "--steps", "300", "--eval-every", "100",
          "--eval-episodes", "1", "--random-steps", "100"]
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 def lrlbench(*args: str, cwd: Path) -> None:
