@@ -47,8 +47,8 @@ def add(store: Store, exp: int, method: str, order_id: str, order: Sequence[str]
     if log:
         store.write_train_log(job.id, job.attempt, [TrainRow(10, 0, {"loss": 1.5}),
                                                     TrainRow(20, 0, {"loss": 0.5})])
-    if method != "multitask":  # finish_job wants K × K finals; the runner's multitask (one row
-        assert store.finish_job(job.id, job.attempt)  # of K) is marked done below, as it will be
+    # The joint multi-task job's p matrix has one row, as the worker tells finish_job.
+    assert store.finish_job(job.id, job.attempt, rows=1 if method == "multitask" else None)
 
 
 def curve(a: float, b: float, c: float) -> list[tuple[str, int, int, list[float]]]:
@@ -86,8 +86,6 @@ def build(path: Path, *, shift: float = 0.0, protocol: dict | None = None) -> st
         [("initial", -1, 0, [0, 0]), ("periodic", 0, 50, [300, 300]),
          ("final", 0, 2 * S, [800, 600])])
     store.close()
-    with sqlite3.connect(path) as conn:
-        conn.execute("UPDATE jobs SET state = 'done' WHERE method = 'multitask'")
     return url
 
 
