@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -98,6 +98,15 @@ def _check_resources(protocol: Protocol, n_tasks: int, workers: int) -> None:
         raise UserError(str(e)) from None
 
 
+def _precision(precision: str, sets: dict[str, dict[str, Any]]) -> str:
+    """`--precision`, refusing a different `--set sac.precision` beside it."""
+    other = sets.get("sac", {}).get("precision", precision)
+    if other != precision:
+        raise UserError(f"--precision {precision} and --set sac.precision={other} disagree; "
+                        "give one")
+    return precision
+
+
 def _split(value: str | None) -> list[str] | None:
     return [v.strip() for v in value.split(",") if v.strip()] if value else None
 
@@ -126,6 +135,10 @@ def run(
     ray_address: RayAddressOption = None,
     cpus_per_job: CpusPerJobOption = 1,
     checkpoints: CheckpointDirOption = None,
+    precision: Annotated[str | None, typer.Option(
+        help="fp32, bf16, or auto: bf16 where this machine's CPU (or GPU) has native bf16, "
+        "else fp32. Decided when the experiment is created and stored in its protocol "
+        "(default: the preset's, fp32).")] = None,
 ) -> None:
     """Run (method × order × seed) jobs; running the same command again adds nothing.
 
@@ -160,6 +173,8 @@ def run(
     try:
         methods = resolve_methods(algo)
         sets = parse_sets(set_ or [])
+        if precision is not None:
+            sets.setdefault("sac", {})["precision"] = _precision(precision, sets)
         sets.setdefault("runner", {})["lease_seconds"] = lease_seconds
         protocol = build_protocol(s, presets[preset], sets, steps_per_task)
         grid = Grid(methods, resolve_orders(s, _split(tasks) or presets[preset]["tasks"],

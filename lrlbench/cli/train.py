@@ -32,7 +32,8 @@ def train(
     random_steps: Annotated[int | None, typer.Option(help="Uniform-random steps first "
                                                     "(default: the SAC config's 10,000).")] = None,
     device: Annotated[str, typer.Option(help="cpu, or cuda when present.")] = "cpu",
-    precision: Annotated[str, typer.Option(help="fp32 or bf16 (autocast).")] = "fp32",
+    precision: Annotated[str, typer.Option(help="fp32, bf16 (autocast), or auto: bf16 where "
+                                           "the hardware has native bf16.")] = "fp32",
     threads: Annotated[int, typer.Option(help="torch threads.")] = 1,
     suite: SuiteOption = None,
 ) -> None:
@@ -47,12 +48,14 @@ def train(
     import torch
 
     from lrlbench.sac.config import SACConfig
+    from lrlbench.sac.precision import resolve_precision
 
     torch.set_num_threads(threads)
-    overrides: dict[str, object] = {"device": device, "precision": precision}
+    overrides: dict[str, object] = {"device": device}
     if random_steps is not None:
         overrides["random_steps"] = random_steps
     try:
+        overrides["precision"] = resolve_precision(precision, device)
         config = SACConfig(**overrides)
     except ValueError as e:
         raise UserError(str(e)) from None

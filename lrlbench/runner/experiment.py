@@ -23,6 +23,7 @@ from lrlbench.methods import registry
 from lrlbench.runner.engine import Schedule
 from lrlbench.sac.config import SACConfig
 from lrlbench.sac.hooks import Method
+from lrlbench.sac.precision import resolve_precision
 
 PRESETS_FILE = "presets.toml"
 PROTOCOL_KEYS = ("steps_per_task", "eval_every", "n_eval_episodes", "checkpoint_every",
@@ -209,6 +210,12 @@ def build_protocol(suite: Suite, preset: dict[str, Any], sets: dict[str, dict[st
         if isinstance(values, dict) and name != "sac":
             sets[name] = {**values, **sets.get(name, {})}
     sac_options = {**preset.get("sac", {}), **sets.pop("sac", {})}
+    if "precision" in sac_options:  # `auto` is decided here, once, and stored concrete
+        try:
+            sac_options["precision"] = resolve_precision(sac_options["precision"],
+                                                         str(sac_options.get("device", "cpu")))
+        except ValueError as e:
+            raise ExperimentError(f"sac.{e}") from None
     runner = {k: preset[k] for k in PROTOCOL_KEYS if k in preset} | sets.pop("runner", {})
     if steps_per_task is not None:
         runner["steps_per_task"] = steps_per_task
