@@ -2,15 +2,15 @@
 
 Five past tasks are simulated with random transitions (the methods' after-task work —
 memories, anchors, Fisher, consolidation — runs on them for real), then the update on task 5 is
-timed for each method and for `sac` in the same run. Prints a table, then the worst ratio.
+timed for each method and for `sac` in the same run, interleaved, best of N. Prints a
+table, then the worst ratio.
 
-    python benchmarks/methods_overhead.py [--updates 60] [--threads 1] [--batch 256]
+    python benchmarks/methods_overhead.py [--updates 60] [--repeats 5] [--methods agem,clos]
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import torch
@@ -45,16 +45,20 @@ def prepared_agent(name: str, transitions: int, config: SACConfig) -> SACAgent:
     return agent
 
 
-def time_updates(agent: SACAgent, n: int, repeats: int = 3) -> float:
-    for _ in range(5):
-        agent.update(CURRENT)
-    samples = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(n):
+def time_updates(agents: dict[str, SACAgent], n: int, repeats: int) -> dict[str, float]:
+    """Best of ``repeats`` timings of ``n`` updates per method, the methods interleaved in
+    every repetition so that load from other processes hits each of them alike."""
+    for agent in agents.values():
+        for _ in range(5):
             agent.update(CURRENT)
-        samples.append((time.perf_counter() - t0) / n)
-    return statistics.median(samples)
+    samples: dict[str, list[float]] = {m: [] for m in agents}
+    for _ in range(repeats):
+        for m, agent in agents.items():
+            t0 = time.perf_counter()
+            for _ in range(n):
+                agent.update(CURRENT)
+            samples[m].append((time.perf_counter() - t0) / n)
+    return {m: min(s) for m, s in samples.items()}
 
 
 def main() -> None:
@@ -63,12 +67,16 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--transitions", type=int, default=5_000)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--methods", default=None,
+                        help="comma-separated subset (sac is always measured)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     config = SACConfig(batch_size=args.batch, buffer_capacity=args.transitions)
-    methods = [m for m, info in available().items() if info.cls.trains]
-    times = {m: time_updates(prepared_agent(m, args.transitions, config), args.updates)
-             for m in methods}
+    methods = [m for m, info in available().items() if info.cls.trains
+               and (args.methods is None or m == "sac" or m in args.methods.split(","))]
+    times = time_updates({m: prepared_agent(m, args.transitions, config) for m in methods},
+                         args.updates, args.repeats)
     base = times["sac"]
     print(f"update time at task {CURRENT} of {TASKS}, batch {args.batch}, "
           f"{args.threads} thread(s); sac = {base * 1e3:.2f} ms")

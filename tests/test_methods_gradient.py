@@ -18,7 +18,7 @@ from lrlbench.methods.registry import get
 from lrlbench.sac.agent import SACAgent
 from lrlbench.sac.config import SACConfig
 from lrlbench.sac.hooks import Method
-from lrlbench.sac.networks import Actor, ActorSpec
+from lrlbench.sac.networks import Actor, ActorSpec, squashed_gaussian
 
 OBS, ACT, TASKS = 6, 3, 3
 CURRENT = 2  # tasks 0 and 1 are past
@@ -86,6 +86,14 @@ def primal_projection(g: np.ndarray, constraints: np.ndarray) -> np.ndarray:
 
 
 
+def own_actor_loss(agent: SACAgent, task: int, obs: Tensor, noise: Tensor) -> Tensor:
+    """``task``'s SAC actor loss on ``obs`` with the given policy noise, one task alone."""
+    mean, log_std = agent.actor.head(agent.actor.features(obs, task), task)
+    action, log_prob = squashed_gaussian(mean, log_std, noise)
+    q = agent.critics[task](obs, action)
+    return (agent.config.alpha * log_prob - torch.minimum(q[0], q[1])).mean()
+
+
 # --------------------------------------------------------------------------- A-GEM
 def agem_agent() -> tuple[SACAgent, AGEM]:
     method = AGEM(AGEMConfig(memory_per_task=50, ref_batch_size=20))
@@ -97,9 +105,11 @@ def test_agem_reference_is_the_mean_past_loss_gradient_through_each_past_head() 
     params, generator = params_of(agent), agent.generator
     state = generator.get_state()
     ref = method.reference_gradient(params, agent.context)
-    generator.set_state(state)
-    per_task = [torch.autograd.grad(agent.actor_loss(k, method.memory.sample(k, 10, generator)),
-                                    params, allow_unused=True) for k in range(CURRENT)]
+    generator.set_state(state)  # the same rows and policy noise, drawn as the method draws them
+    obs = method.memory.stacked(range(CURRENT)).sample(10, generator)
+    noise = torch.randn(CURRENT, 10, ACT, generator=generator)
+    per_task = [torch.autograd.grad(own_actor_loss(agent, k, obs[k], noise[k]), params,
+                                    allow_unused=True) for k in range(CURRENT)]
     expected = (full(list(per_task[0]), params) + full(list(per_task[1]), params)) / 2
     torch.testing.assert_close(full(list(ref), params), expected, rtol=1e-5, atol=1e-8)
     heads = agent.actor.heads
@@ -189,11 +199,16 @@ def test_gem_batched_past_gradients_equal_per_task_autograd(cls: type[GEM],
     generator.set_state(state)
     trunk = list(agent.actor.trunk.parameters())
     assert past.tasks == [0, 1]
+    # Draw as the method does: equal batches go through one batched pass (all rows, then
+    # one noise tensor); memories of different sizes one task at a time.
+    if batch_size is not None:
+        obs = [method.memory.sample(k, batch_size, generator).obs for k in past.tasks]
+        noise = torch.randn(len(obs), batch_size, ACT, generator=generator)
     for row, k in enumerate(past.tasks):
-        batch = (method.memory.sample(k, batch_size, generator) if batch_size is not None
-                 else method.memory.whole(k))
         head = list(agent.actor.heads[k].parameters())
-        grads = torch.autograd.grad(agent.actor_loss(k, batch), trunk + head)
+        loss = (own_actor_loss(agent, k, obs[row], noise[row]) if batch_size is not None
+                else agent.actor_loss(k, method.memory.whole(k)))
+        grads = torch.autograd.grad(loss, trunk + head)
         torch.testing.assert_close(past.trunk[row], torch.cat([g.reshape(-1)
                                                                for g in grads[:len(trunk)]]),
                                    rtol=1e-5, atol=1e-7)

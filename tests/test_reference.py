@@ -1,6 +1,8 @@
 """Refactors change no number: today's code reproduces, bit for bit, a smoke run of every method
 and a short `lrlbench train` stored before the engine refactor (`tests/data/reference_smoke.json`,
-made by `tests/data/make_reference.py` at the commit it names)."""
+made by `tests/data/make_reference.py` at the commit it names). Methods whose computation was
+changed on purpose since are remade alone, each with its commit and reason (`made_by.remade`):
+A-GEM and GEM, whose past-task losses became one batched pass (issue 13)."""
 
 from __future__ import annotations
 

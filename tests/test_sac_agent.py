@@ -270,19 +270,22 @@ def test_past_actor_loss_is_each_tasks_own_loss_and_follows_their_critics() -> N
     obs = torch.rand(2, 5, OBS) * 2 - 1
     noise = torch.randn(2, 5, ACT, generator=torch.Generator().manual_seed(0))
 
-    def own_losses() -> Tensor:
+    def own_losses(entropy: bool = True) -> Tensor:
         losses = []
         for row, k in enumerate(tasks):
             mean, log_std = agent.actor.head(agent.actor.features(obs[row], k), k)
             action, log_prob = squashed_gaussian(mean, log_std, noise[row])
             q = agent.critics[k](obs[row], action)
-            alpha = agent.log_alpha[k].exp()
+            alpha = agent.log_alpha[k].exp() if entropy else 0.0
             losses.append((alpha * log_prob - torch.minimum(q[0], q[1])).mean())
         return torch.stack(losses).mean()
 
     saved = copy.deepcopy(agent.state_dict())
     first = agent.past_actor_loss(tasks, obs, noise)
     torch.testing.assert_close(first, own_losses())
+    # Without the entropy term (the authors' A-GEM/GEM reference loss): − min Q alone.
+    torch.testing.assert_close(agent.past_actor_loss(tasks, obs, noise, entropy=False),
+                               own_losses(entropy=False))
     for _ in range(5):
         agent.update(2)
     trained = agent.past_actor_loss(tasks, obs, noise)

@@ -82,21 +82,24 @@ class AGEM(EpisodicMemoryMethod):
                            ) -> tuple[Tensor | None, ...]:
         """∇ of the mean past-task actor loss on a fresh memory batch (None: unused parameter).
 
-        Draws the batch and the policy noise from the agent's generator.
+        Every past task's rows go through one batched pass (``past_actor_loss``: one trunk
+        pass, one matmul per head and critic layer for all of them); an equal number of rows
+        per task makes its mean over rows the mean of the tasks' losses. Draws the batch and
+        the policy noise from the agent's generator.
         """
         cfg, agent, past = self.config, ctx.agent, self.past_tasks(ctx.task)
         per_task = cfg.rows_per_task or -(-cfg.ref_batch_size // len(past))
-        sources = agent.buffers if cfg.reference == "buffer" else None
-        losses = [agent.actor_loss(k, (sources[k].sample(per_task, agent.generator) if sources
-                                       else self.memory.sample(k, per_task, agent.generator)),
-                                   entropy=cfg.reference_entropy)
-                  for k in past]
+        if cfg.reference == "buffer":
+            obs = torch.stack([agent.buffers[k].sample(per_task, agent.generator).obs
+                               for k in past])
+        else:
+            obs = self.memory.stacked(past).sample(per_task, agent.generator)
+        loss = agent.past_actor_loss(past, obs, entropy=cfg.reference_entropy)
         if cfg.trunk_only:
             trunk_ids = {id(p) for p in agent.actor.trunk.parameters()}
-            grads = iter(torch.autograd.grad(torch.stack(losses).mean(),
-                                             [p for p in params if id(p) in trunk_ids]))
+            grads = iter(torch.autograd.grad(loss, [p for p in params if id(p) in trunk_ids]))
             return tuple(next(grads) if id(p) in trunk_ids else None for p in params)
-        return torch.autograd.grad(torch.stack(losses).mean(), params, allow_unused=True)
+        return torch.autograd.grad(loss, params, allow_unused=True)
 
     def transform_grads(self, params: list[Tensor], ctx: TaskContext) -> None:
         past = self.past_tasks(ctx.task)

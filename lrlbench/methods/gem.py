@@ -10,13 +10,14 @@ and g is replaced by g̃ = Gᵀv + g. A past task's gradient lives on the trunk 
 only, so GGᵀ = G_trunk G_trunkᵀ + diag(‖g_k,head‖²), Gg = G_trunk g_trunk, and g̃ changes the
 trunk's gradient and gives past head k the gradient v_k g_k,head.
 
-The t gradients come from one backward pass: the forward records each trunk Linear's input x
-and output z for every task's batch; one backward of Σ_k L_k gives ∂L_k/∂z on task k's rows
-(tasks share no rows and no head) and each head's gradient; task k's weight gradient is then
-δ_kᵀ x_k, one batched matmul per layer for all tasks. (A loop of t backward passes does the same
-work with t times the overhead; ``is_grads_batched`` over the stacked losses does t times the
-work, since every cotangent runs through every task's graph. At the paper's shapes, 5 tasks of
-256 rows, one thread: this 51 ms, the loop 80 ms, ``is_grads_batched`` 240 ms.)
+The t gradients come from one backward pass: the forward (one batched pass over every past
+task's rows) records each trunk Linear's input x and output z; one backward of Σ_k L_k gives
+∂L_k/∂z on task k's rows (tasks share no rows and no head) and each head's gradient; task k's
+weight gradient is then δ_kᵀ x_k, one batched matmul per layer for all tasks. (A loop of t
+backward passes does the same work with t times the overhead; ``is_grads_batched`` over the
+stacked losses does t times the work, since every cotangent runs through every task's graph.
+At the paper's shapes, 5 tasks of 256 rows, one thread: this 51 ms, the loop 80 ms,
+``is_grads_batched`` 240 ms, before the forward was batched too.)
 """
 
 from __future__ import annotations
@@ -111,6 +112,14 @@ def solve_dual(gram: Tensor, gg: Tensor, margin: float, eps: float) -> Tensor:
     return torch.from_numpy(v).to(gram.device)
 
 
+def per_task_rows(tensors: list[Tensor], rows: list[int], dtype: torch.dtype) -> Tensor:
+    """(t, longest, features): one batched pass's (Σ rows, features) tensor cut into the t
+    tasks' equal blocks, or one tensor per task zero-padded (zero rows add nothing)."""
+    if len(tensors) == 1:
+        return tensors[0].to(dtype).view(len(rows), rows[0], -1)
+    return pad_sequence([t.to(dtype) for t in tensors], batch_first=True)
+
+
 @register("gem", config=GEMConfig, category="gradient")
 class GEM(EpisodicMemoryMethod):
     """Gradient episodic memory: no actor step may raise any single past task's loss."""
@@ -148,31 +157,42 @@ class GEM(EpisodicMemoryMethod):
     def past_gradients(self, ctx: TaskContext) -> PastGradients:
         """g_k of every past task k, from one backward pass (see the module docstring).
 
-        Batches (when sampled) and policy noise come from the agent's generator.
+        When the past tasks' batches have equal sizes (always, unless a task's buffer held
+        fewer transitions than memory_per_task) their forward is one batched pass too
+        (``past_actor_loss``: Σ_k L_k is K times its mean over all rows); otherwise one pass
+        per task. Batches (when sampled) and policy noise come from the agent's generator.
         """
         agent = ctx.agent
         layout = self._trunk_layout(agent.actor)
         past = self.past_tasks(ctx.task)
-        losses, taps = [], []
-        for k in past:
-            with tap_linears(layout.linears) as task_taps:
-                losses.append(agent.actor_loss(k, self._batch(k, ctx),
-                                               entropy=self.config.reference_entropy))
-            check_taps(task_taps, layout.linears)
-            taps.append(sorted(task_taps, key=lambda tap: layout.position[id(tap[0])]))
+        batches = [self._batch(k, ctx) for k in past]
+        rows = [len(b.obs) for b in batches]
+        entropy = self.config.reference_entropy
+        passes: list[list[tuple[nn.Linear, Tensor, Tensor]]] = []
+        if len(set(rows)) == 1:
+            with tap_linears(layout.linears) as taps:
+                loss = len(past) * agent.past_actor_loss(
+                    past, torch.stack([b.obs for b in batches]), entropy=entropy)
+            passes.append(taps)
+        else:
+            losses = []
+            for k, batch in zip(past, batches, strict=True):
+                with tap_linears(layout.linears) as taps:
+                    losses.append(agent.actor_loss(k, batch, entropy=entropy))
+                passes.append(taps)
+            loss = torch.stack(losses).sum()
+        for taps in passes:
+            check_taps(taps, layout.linears)
+            taps.sort(key=lambda tap: layout.position[id(tap[0])])
         heads = [list(agent.actor.heads[k].parameters()) for k in past]
-        outputs = [z for task_taps in taps for _, _, z in task_taps]
-        grads = torch.autograd.grad(torch.stack(losses).sum(),
-                                    outputs + [p for head in heads for p in head])
+        outputs = [z for taps in passes for _, _, z in taps]
+        grads = torch.autograd.grad(loss, outputs + [p for head in heads for p in head])
         n_layers, dtype = len(layout.linears), layout.params[0].dtype
         per_param: list[Tensor | None] = [None] * len(layout.params)
         for j, layer in enumerate(layout.linears):
-            # Rows are padded with zeros when memories differ in size; zero rows add nothing.
             # (In the parameters' dtype: under bf16 autocast the taps are bf16.)
-            x = pad_sequence([task_taps[j][1].detach().to(dtype) for task_taps in taps],
-                             batch_first=True)
-            d = pad_sequence([g.to(dtype) for g in grads[j:len(outputs):n_layers]],
-                             batch_first=True)
+            x = per_task_rows([taps[j][1].detach() for taps in passes], rows, dtype)
+            d = per_task_rows(list(grads[j:len(outputs):n_layers]), rows, dtype)
             per_param[layout.index[id(layer.weight)]] = torch.bmm(d.transpose(1, 2), x)
             if layer.bias is not None:
                 per_param[layout.index[id(layer.bias)]] = d.sum(1)

@@ -224,14 +224,17 @@ class SACAgent:
         """
         return self._actor_loss(task, batch.obs, self._alpha_value(task) if entropy else 0.0)[0]
 
-    def past_actor_loss(self, tasks: Sequence[int], obs: Tensor, noise: Tensor | None = None
-                        ) -> Tensor:
+    def past_actor_loss(self, tasks: Sequence[int], obs: Tensor, noise: Tensor | None = None,
+                        entropy: bool = True) -> Tensor:
         """Mean over all rows of ``alpha_k log pi_k - min Q^k``, row block k of ``obs``
-        (K, m, obs) through task ``tasks[k]``'s head, frozen critic and temperature.
+        (K, m, obs) through task ``tasks[k]``'s head, frozen critic and temperature; without
+        ``entropy``, of ``- min Q^k`` alone (as ``actor_loss``).
 
         One batched pass for all K tasks (one trunk pass, one matmul per head and critic
-        layer); for methods that replay past tasks (ER, CLOS). ``noise`` (K, m, act) is drawn
-        from ``generator`` unless given. Gradients reach the actor only.
+        layer); for methods that replay past tasks (ER, CLOS) or take their gradient (A-GEM,
+        GEM). With equal blocks the mean over all rows is the mean of the K tasks' losses.
+        ``noise`` (K, m, act) is drawn from ``generator`` unless given. Gradients reach the
+        actor only.
         """
         critics, alpha = self._past_critics(tuple(tasks))
         with self.autocast():
@@ -242,7 +245,7 @@ class SACAgent:
         action, log_prob = squashed_gaussian(mean, log_std, noise)
         with self.autocast():
             min_q = critics.min_q(obs, action)
-        return (alpha * log_prob - min_q).mean()
+        return ((alpha * log_prob - min_q) if entropy else -min_q).mean()
 
     def _past_critics(self, tasks: tuple[int, ...]) -> tuple[StackedTwinQ, Tensor | float]:
         if self._past is None or self._past[0] != tasks:

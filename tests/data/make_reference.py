@@ -3,13 +3,15 @@ short `lrlbench train`, as computed by the code of the commit this file names.
 
 Made before the engine refactor (issue 11) and read by `tests/test_reference.py`, which reruns
 the same commands on today's code and requires the same numbers, bit for bit. Rerun it only on
-purpose (a change that is meant to change what a run computes), and say so in the changelog:
+purpose (a change that is meant to change what a run computes), and say so in the changelog;
+`--only` remakes just the named methods' jobs and records, per method, the commit and why:
 
-    MUJOCO_GL=egl python tests/data/make_reference.py
+    MUJOCO_GL=egl python tests/data/make_reference.py [--only agem,gem --why "..."]
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import platform
 import sqlite3
@@ -67,13 +69,35 @@ def make(work: Path) -> dict:
     return {"jobs": stored_numbers(work / "runs.sqlite"), "train": train_curve(work / "train")}
 
 
-if __name__ == "__main__":
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", help="comma-separated methods whose jobs to remake")
+    parser.add_argument("--why", help="why their numbers changed (required with --only)")
+    args = parser.parse_args()
+    if args.only and not args.why:
+        parser.error("--only needs --why")
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
                             cwd=HERE).stdout.strip()
     with tempfile.TemporaryDirectory() as tmp:
         numbers = make(Path(tmp))
-    numbers["made_by"] = {"commit": commit, "machine": platform.machine(), "cpu": cpu_model(),
-                          "run": " ".join(["lrlbench", *RUN]),
-                          "train": " ".join(["lrlbench", *TRAIN])}
-    (HERE / "reference_smoke.json").write_text(json.dumps(numbers, indent=0) + "\n")
-    print(f"wrote {HERE / 'reference_smoke.json'} from {commit}")
+    target = HERE / "reference_smoke.json"
+    if args.only:
+        methods = args.only.split(",")
+        stored = json.loads(target.read_text())
+        for job, values in numbers["jobs"].items():
+            if job.split("/")[0] in methods:
+                stored["jobs"][job] = values
+        for method in methods:
+            stored["made_by"].setdefault("remade", {})[method] = {"commit": commit,
+                                                                  "why": args.why}
+        numbers = stored
+    else:
+        numbers["made_by"] = {"commit": commit, "machine": platform.machine(),
+                              "cpu": cpu_model(), "run": " ".join(["lrlbench", *RUN]),
+                              "train": " ".join(["lrlbench", *TRAIN])}
+    target.write_text(json.dumps(numbers, indent=0) + "\n")
+    print(f"wrote {target} from {commit}")
+
+
+if __name__ == "__main__":
+    main()
