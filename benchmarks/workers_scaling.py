@@ -7,6 +7,8 @@
 Prints the speed-up last.
 
     python benchmarks/workers_scaling.py [--jobs 4] [--steps 2000]
+    python benchmarks/workers_scaling.py --preset quick --steps 1500 \
+        --set sac.random_steps=300 --set sac.learning_starts=300 --set runner.eval_every=1500
 """
 
 from __future__ import annotations
@@ -24,13 +26,14 @@ from typing import Any
 from lrlbench.db import Store
 
 
-def grid_time(workers: int, jobs: int, steps: int, folder: Path) -> float:
+def grid_time(workers: int, jobs: int, steps: int, folder: Path, preset: str,
+              sets: list[str]) -> float:
     db = folder / f"w{workers}.sqlite"
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "lrlbench", "run", "--algo", "sac", "--preset",
-                    "smoke", "--seeds", str(jobs), "--steps-per-task", str(steps),
-                    "--workers", str(workers), "--db", str(db)], check=True,
-                   capture_output=True)
+                    preset, "--seeds", str(jobs), "--steps-per-task", str(steps),
+                    "--workers", str(workers), "--db", str(db),
+                    *(a for s in sets for a in ("--set", s))], check=True, capture_output=True)
     return time.perf_counter() - t0
 
 
@@ -82,13 +85,18 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=4)
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--db-steps", type=int, default=2000)
+    parser.add_argument("--preset", default="smoke",
+                        help="networks and tasks of this preset (quick: the paper's widths)")
+    parser.add_argument("--set", dest="sets", action="append", default=[],
+                        help="passed to lrlbench run, e.g. sac.random_steps=200")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        one = grid_time(1, args.jobs, args.steps, folder)
-        two = grid_time(2, args.jobs, args.steps, folder)
+        one = grid_time(1, args.jobs, args.steps, folder, args.preset, args.sets)
+        two = grid_time(2, args.jobs, args.steps, folder, args.preset, args.sets)
         db_s, total_s = db_share(args.db_steps, folder)
-    print(f"grid: {args.jobs} sac jobs, smoke preset, {args.steps} steps per task")
+    print(f"grid: {args.jobs} sac jobs, {args.preset} preset {' '.join(args.sets)}, "
+          f"{args.steps} steps per task")
     print(f"  1 worker   {one:7.1f} s  {args.jobs / one * 3600:8.0f} jobs/hour")
     print(f"  2 workers  {two:7.1f} s  {args.jobs / two * 3600:8.0f} jobs/hour")
     print(f"database writes: {db_s * 1e3:.0f} ms of a {total_s:.1f} s job "
