@@ -47,6 +47,7 @@ def train(
 
     import torch
 
+    from lrlbench.runner.experiment import ExperimentError, check_device
     from lrlbench.sac.config import SACConfig
     from lrlbench.sac.precision import resolve_precision
 
@@ -57,7 +58,8 @@ def train(
     try:
         overrides["precision"] = resolve_precision(precision, device)
         config = SACConfig(**overrides)
-    except ValueError as e:
+        check_device(config.device)
+    except (ValueError, ExperimentError) as e:
         raise UserError(str(e)) from None
     out = out or Path("runs") / f"train-{task}-s{seed}"
     out.mkdir(parents=True, exist_ok=True)

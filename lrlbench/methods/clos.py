@@ -88,6 +88,7 @@ class SubspaceActor(Actor):
         # bases[t] = U_t, columns t·r … (t+1)·r − 1 of the orthogonal matrix.
         self.register_buffer("bases", basis.view(spec.trunk_out, spec.num_tasks, rank)
                              .permute(1, 0, 2).contiguous())
+        self._index: tuple[tuple[int, ...], Tensor] | None = None
 
     def features(self, obs: Tensor, task: int) -> Tensor:
         u = self.bases[task]
@@ -96,9 +97,17 @@ class SubspaceActor(Actor):
     def stacked_features(self, obs: Tensor, tasks: Sequence[int]) -> Tensor:
         """One trunk pass for all K blocks, then P_k on block k: one batched matmul pair."""
         k, m, _ = obs.shape
-        u = self.bases[list(tasks)]
+        u = self.bases.index_select(0, self._task_index(tuple(tasks)))
         features = self.trunk(obs.view(k * m, -1)).view(k, m, -1)
         return torch.bmm(torch.bmm(features, u), u.transpose(1, 2))
+
+    def _task_index(self, tasks: tuple[int, ...]) -> Tensor:
+        """``tasks`` as an index tensor on the bases' device, cached (a Python list index would
+        be copied to the device, with a stream sync, on every call)."""
+        if (self._index is None or self._index[0] != tasks
+                or self._index[1].device != self.bases.device):
+            self._index = (tasks, torch.tensor(tasks, device=self.bases.device))
+        return self._index[1]
 
     def stiefel_weights(self) -> list[Tensor]:
         """The trunk's weights as tall (n ≥ p) views whose columns are kept orthonormal."""
@@ -131,7 +140,8 @@ def authors_cayley_step(w: Tensor, g: Tensor, lr: float) -> Tensor:
     289-297): A = GWᵀ − WGᵀ, τ = min(lr, 1/(‖A‖₁ + 1e-8)), and two fixed-point iterations of
     Y = W − (τ/2) A (W + Y) from Y₀ = W − τAW. Preserves WᵀW (to second order in τ)."""
     a = g @ w.T - w @ g.T
-    tau = min(lr, 1.0 / (float(a.abs().sum()) + 1e-8))
+    # min(lr, 1/(‖A‖₁ + 1e-8)) in float64 on A's device (no host sync), as Python computed it
+    tau = (1.0 / (a.abs().sum().double() + 1e-8)).clamp(max=lr)
     y = w - tau * (a @ w)
     for _ in range(2):
         y = w - 0.5 * tau * (a @ (w + y))

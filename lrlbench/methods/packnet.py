@@ -51,6 +51,12 @@ class PackNetActor(Actor):
             self.register_buffer(f"owner{i}", torch.full_like(layer.weight, FREE,
                                                               dtype=torch.uint8))
         self.register_buffer("finished", torch.zeros(spec.num_tasks, dtype=torch.bool))
+        self._finished: set[int] = set()  # host copy of `finished`, read by every forward
+        self.register_load_state_dict_post_hook(lambda module, _keys: module.refresh())
+
+    def refresh(self) -> None:
+        """Re-read the host copy of `finished` (after a load, or a task's end)."""
+        self._finished = {int(t) for t in torch.nonzero(self.finished).flatten()}
 
     @property
     def owners(self) -> list[Tensor]:
@@ -59,12 +65,12 @@ class PackNetActor(Actor):
 
     def task_weights(self, task: int) -> list[Tensor]:
         """The trunk weights ``task`` reads: owned by tasks ≤ it once it ended, else all."""
-        if not bool(self.finished[task]):
+        if task not in self._finished:
             return [m.weight for m in self.linears]
         return [m.weight * (o <= task) for m, o in zip(self.linears, self.owners, strict=True)]
 
     def features(self, obs: Tensor, task: int) -> Tensor:
-        if not bool(self.finished[task]):
+        if task not in self._finished:
             return self.trunk(obs)
         x, weights = obs, iter(self.task_weights(task))
         for module in self.trunk:
@@ -156,10 +162,11 @@ class PackNet(Method):
         self._retraining = task
         try:
             for _ in range(math.ceil(self.config.retrain_fraction * self.task_updates)):
-                ctx.agent.update(task)
+                ctx.agent.update(task, metrics=False)
         finally:
             self._retraining = None
         actor.finished[task] = True
+        actor.refresh()
         self._hold([o == FREE for o in actor.owners])
 
     def memory_bytes(self) -> dict[int, int]:

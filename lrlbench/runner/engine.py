@@ -30,7 +30,7 @@ from lrlbench.envs import FlatEnv, Suite, load_flat
 from lrlbench.runner import drift
 from lrlbench.runner.drift import DriftRow
 from lrlbench.runner.loop import TaskProgress, evaluate_task, train_tasks
-from lrlbench.sac.agent import SACAgent
+from lrlbench.sac.agent import SACAgent, to_device
 
 TRAIN_SEED_OFFSET, EVAL_SEED_OFFSET = 0, 500
 
@@ -256,5 +256,5 @@ class LifelongRun:
         self.agent.load_state_dict(state["agent"])
         for task, env_state in zip(self.tasks, state["envs"], strict=True):
             task.train.set_state(env_state)
-        self._kept = list(state["drift"])
+        self._kept = [to_device(kept, self.agent.device) for kept in state["drift"]]
         return state["task_index"], state["step"]

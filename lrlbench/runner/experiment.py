@@ -256,10 +256,8 @@ def job_memory_bytes(protocol: Protocol, n_tasks: int) -> int:
     return PROCESS_BYTES + n_tasks * rows * width * 4
 
 
-def check_resources(protocol: Protocol, n_tasks: int, workers: int) -> None:
-    """Refuse, before anything is written or spawned, a device this machine does not have or
-    jobs whose memory would not fit: they would only fail one by one inside the workers."""
-    device = protocol.sac.device
+def check_device(device: str) -> None:
+    """Refuse a CUDA device (or index) this machine does not have, in one line."""
     if device.startswith("cuda"):
         import torch
 
@@ -268,6 +266,12 @@ def check_resources(protocol: Protocol, n_tasks: int, workers: int) -> None:
             found = torch.cuda.device_count() if torch.cuda.is_available() else 0
             raise ExperimentError(f"sac.device = {device!r}, but this machine has {found} CUDA "
                                   "device(s); use sac.device=cpu")
+
+
+def check_resources(protocol: Protocol, n_tasks: int, workers: int) -> None:
+    """Refuse, before anything is written or spawned, a device this machine does not have or
+    jobs whose memory would not fit: they would only fail one by one inside the workers."""
+    check_device(protocol.sac.device)
     total, available = _memory()
     width = 2 * FlatEnv.observation_dim + FlatEnv.action_dim + 2
     buffer = protocol.sac.buffer_capacity * width * 4

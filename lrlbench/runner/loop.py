@@ -119,8 +119,12 @@ def train_tasks(
         if done:
             progress.episode_return, episode_return = episode_return, 0.0
         if agent.can_update(task):
-            for _ in range(updates_per_step):
-                progress.losses = agent.update(task)
+            # Losses are read at episode ends only: convert them (a device sync) there.
+            last = (step + 1) % episode == 0
+            for u in range(updates_per_step):
+                losses = agent.update(task, metrics=last and u == updates_per_step - 1)
+            if last:
+                progress.losses = losses
         progress.step = step + 1
         if on_step is not None and (done or progress.step % 100 == 0):
             on_step(progress)

@@ -103,7 +103,7 @@ class SACAgent:
         # act() writes observations into this preallocated row through a numpy view (cheaper
         # than torch.from_numpy, and read-only env arrays trigger no warning), then moves it
         # to the device only if that is not the CPU.
-        self._act_cpu = torch.empty(1, obs_dim)
+        self._act_cpu = torch.empty(1, obs_dim, pin_memory=self.device.type == "cuda")
         self._act_np = self._act_cpu.numpy()
         self._act_obs = self._act_cpu.to(self.device)
 
@@ -116,7 +116,8 @@ class SACAgent:
         self._act_np[0] = obs
         with torch.inference_mode():
             if self._act_obs is not self._act_cpu:
-                self._act_obs.copy_(self._act_cpu)
+                # Pinned, so no stream sync; the row is free again once the action is read.
+                self._act_obs.copy_(self._act_cpu, non_blocking=True)
             if deterministic:
                 action = self.actor.deterministic(self._act_obs, task)
             else:
@@ -255,11 +256,11 @@ class SACAgent:
         return self._past[1], self._past[2]
 
     # ----------------------------------------------------------------- update
-    def update(self, task: int) -> dict[str, float]:
+    def update(self, task: int, metrics: bool = True) -> dict[str, float] | None:
         """One gradient step on ``task``: critic, actor (through the method's hooks), α, targets.
 
-        Metrics are stacked and converted once: one device-to-host sync per update on a GPU
-        (on CPU this costs ~4 µs against ~1 µs for separate ``.item()`` calls; negligible).
+        With ``metrics``, they are stacked and converted once: one device-to-host sync on a
+        GPU; without, None and no sync (the training loop asks only at episode ends).
         """
         cfg = self.config
         hooks = self._hooks
@@ -314,11 +315,12 @@ class SACAgent:
         target_params, online_params = self._polyak_pairs[task]
         torch._foreach_lerp_(target_params, online_params, cfg.tau)
         self.num_updates += 1
-
-        metrics = dict(zip(names, torch.stack(values).tolist(), strict=True))
+        if not metrics:
+            return None
+        out = dict(zip(names, torch.stack(values).tolist(), strict=True))
         if not self.auto_alpha:
-            metrics["alpha"] = cfg.alpha
-        return metrics
+            out["alpha"] = cfg.alpha
+        return out
 
     # ----------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict[str, Any]:
@@ -384,8 +386,23 @@ class SACAgent:
         self.np_rng.bit_generator.state = state["numpy_rng"]
         py = state["python_rng"]
         random.setstate((py["version"], tuple(py["internal"]), py["gauss"]))
-        self.method.load_state_dict(state["method"])
+        # A worker loads checkpoints onto the CPU (runner.checkpoint.load): the method's
+        # tensors (anchors, Fishers, importances, cloned rows) go back to the agent's device.
+        self.method.load_state_dict(to_device(state["method"], self.device))
         self._past = None
+
+
+def to_device(state: Any, device: torch.device) -> Any:
+    """``state`` (nested dicts, lists and tuples) with every tensor moved to ``device``."""
+    if isinstance(state, Tensor):
+        return state.to(device)
+    if isinstance(state, dict):
+        return {k: to_device(v, device) for k, v in state.items()}
+    if isinstance(state, list):
+        return [to_device(v, device) for v in state]
+    if isinstance(state, tuple):
+        return tuple(to_device(v, device) for v in state)
+    return state
 
 
 def _adam(params: Any, lr: float) -> torch.optim.Adam:
@@ -400,4 +417,7 @@ def _resolve_device(name: str) -> torch.device:
             f"SACConfig.device = {name!r} was asked for, but CUDA is not available here; "
             "use device='cpu'"
         )
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        raise RuntimeError(f"SACConfig.device = {name!r} was asked for, but this machine has "
+                           f"{torch.cuda.device_count()} CUDA device(s)")
     return device

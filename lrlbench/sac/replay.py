@@ -44,7 +44,11 @@ class ReplayBuffer:
         )
         # Single-row writes go through numpy (several times cheaper than torch indexing): on
         # CPU straight into the storage, elsewhere into a staging row copied over once.
-        self._staging = None if self.device.type == "cpu" else torch.empty(width)
+        cuda = self.device.type == "cuda"
+        self._staging = None if self.device.type == "cpu" else torch.empty(width, pin_memory=cuda)
+        # Recorded after each non-blocking copy from the staging row: the next add waits on it
+        # (already passed in practice) before overwriting the row.
+        self._copied = torch.cuda.Event() if cuda else None
         self._np = self.data.numpy() if self._staging is None else self._staging.numpy()[None]
         self.pos = 0
         self.size = 0
@@ -68,6 +72,8 @@ class ReplayBuffer:
     ) -> None:
         """Write one transition in place, overwriting the oldest once full."""
         o, a, n, r, d = self._cols
+        if self._copied is not None:
+            self._copied.synchronize()
         row = self._np[0 if self._staging is not None else self.pos]
         row[o] = obs
         row[a] = action
@@ -75,7 +81,9 @@ class ReplayBuffer:
         row[r] = reward
         row[d] = terminated
         if self._staging is not None:
-            self.data[self.pos].copy_(self._staging)
+            self.data[self.pos].copy_(self._staging, non_blocking=self._copied is not None)
+            if self._copied is not None:
+                self._copied.record(torch.cuda.current_stream(self.device))
         self.pos = (self.pos + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
         self.num_added += 1
