@@ -9,6 +9,8 @@ from pathlib import Path
 import pytest
 from conftest import SUITE
 
+from lrlbench.envs import FlatEnv
+from lrlbench.runner.engine import LifelongRun, MemorySink, task_envs
 from lrlbench.runner.experiment import (
     ExperimentError,
     Protocol,
@@ -16,6 +18,7 @@ from lrlbench.runner.experiment import (
     load_presets,
     parse_sets,
 )
+from lrlbench.sac.agent import SACAgent
 
 ROOT = Path(__file__).parent.parent
 # The smoke protocol's hash before steps_per_task moved from SACConfig to Protocol (commit
@@ -150,3 +153,23 @@ def test_a_presets_method_sections_are_method_options_and_set_overrides_them() -
                                 parse_sets(["gem.memory_strength=0.5"]), None)
     assert overridden.method_options["gem"]["memory_strength"] == 0.5
     assert overridden.method_options["gem"]["trunk_only"] is True
+
+
+def test_final_evaluations_may_use_more_episodes_than_the_periodic_ones() -> None:
+    """`runner.n_final_episodes`: the p[i, j] (initial and end-of-task evaluations) from more
+    episodes than the periodic curve; stored only when set, so older protocols keep their hash."""
+    smoke = load_presets()["smoke"]
+    base = build_protocol(SUITE, smoke, {}, None)
+    more = build_protocol(SUITE, smoke, {"runner": {"n_final_episodes": 4}}, None)
+    assert "n_final_episodes" not in base.to_dict() and more.to_dict()["n_final_episodes"] == 4
+    assert more.config_hash() != base.config_hash()
+    assert Protocol.from_dict(more.to_dict(), SUITE).schedule() == more.schedule()
+    agent = SACAgent(FlatEnv.observation_dim, FlatEnv.action_dim, 1, more.sac, seed=0,
+                     method=more.build_method("sac"))
+    sink = MemorySink()
+    LifelongRun(agent, task_envs(("T0",), SUITE, 0), more.schedule(), sink).run()
+    episodes = {(row.kind, row.global_step): row.n_episodes for row in sink.evaluations}
+    assert episodes == {("initial", 0): 4, ("periodic", 80): 1, ("final", 160): 4}
+    with pytest.raises(ExperimentError, match="n_final_episodes must be a positive integer, "
+                       "got 0"):
+        build_protocol(SUITE, smoke, {"runner": {"n_final_episodes": 0}}, None)

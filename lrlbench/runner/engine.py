@@ -56,6 +56,15 @@ class Schedule:
     checkpoint_every: int
     """Steps between mid-task checkpoints (0: only at task ends); a multiple of the episode."""
     episode_steps: int
+    n_final_episodes: int | None = None
+    """Episodes of the initial and end-of-task evaluations (the p[i, j] every metric is made
+    of), when they need more than the periodic ones; None: n_eval_episodes."""
+
+    def episodes(self, kind: str) -> int:
+        """Evaluation episodes of an evaluation of `kind` ("initial", "periodic", "final")."""
+        if kind == "periodic" or self.n_final_episodes is None:
+            return self.n_eval_episodes
+        return self.n_final_episodes
 
 
 @dataclass(frozen=True)
@@ -198,7 +207,7 @@ class LifelongRun:
         the phase being (or just) trained (the task's, in a lifelong run), -1 before any."""
         rows = []
         for j, task in enumerate(self.tasks):
-            res = evaluate_task(self.agent, task.evaluation, j, self.schedule.n_eval_episodes,
+            res = evaluate_task(self.agent, task.evaluation, j, self.schedule.episodes(kind),
                                 task.eval_seed)
             rows.append(EvalRow(kind=kind, trained_task_index=trained, eval_task_index=j,
                                 eval_task_id=task.task_id, global_step=self.agent.env_steps,

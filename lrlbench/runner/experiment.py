@@ -27,7 +27,7 @@ from lrlbench.sac.precision import resolve_precision
 
 PRESETS_FILE = "presets.toml"
 PROTOCOL_KEYS = ("steps_per_task", "eval_every", "n_eval_episodes", "checkpoint_every",
-                 "lease_seconds")
+                 "lease_seconds", "n_final_episodes")
 
 
 class ExperimentError(ValueError):
@@ -46,6 +46,9 @@ class Protocol:
     n_eval_episodes: int
     checkpoint_every: int
     lease_seconds: float = 120.0
+    n_final_episodes: int | None = None
+    """Episodes of the initial and end-of-task evaluations; None: n_eval_episodes. Stored
+    only when set, so protocols made before it existed keep their hash."""
 
     def to_dict(self) -> dict[str, Any]:
         """The stored form. `steps_per_task` is stored in the "sac" section, where experiments
@@ -59,7 +62,7 @@ class Protocol:
             "eval_every": self.eval_every,
             "n_eval_episodes": self.n_eval_episodes,
             "checkpoint_every": self.checkpoint_every,
-        }
+        } | ({} if self.n_final_episodes is None else {"n_final_episodes": self.n_final_episodes})
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], suite: Suite) -> Protocol:
@@ -74,7 +77,8 @@ class Protocol:
             protocol = cls(suite=suite, sac=SACConfig.from_dict(sac),
                            method_options=d["method_options"], steps_per_task=steps,
                            eval_every=d["eval_every"], n_eval_episodes=d["n_eval_episodes"],
-                           checkpoint_every=d["checkpoint_every"])
+                           checkpoint_every=d["checkpoint_every"],
+                           n_final_episodes=d.get("n_final_episodes"))
         except (TypeError, ValueError) as e:
             raise ExperimentError(f"the stored protocol is invalid here: {e}") from None
         check_method_options(protocol.method_options)
@@ -94,7 +98,8 @@ class Protocol:
         return Schedule(steps_per_task=self.steps_per_task, eval_every=self.eval_every,
                         n_eval_episodes=self.n_eval_episodes,
                         checkpoint_every=self.checkpoint_every,
-                        episode_steps=self.suite.timing.episode_steps)
+                        episode_steps=self.suite.timing.episode_steps,
+                        n_final_episodes=self.n_final_episodes)
 
 
 @dataclass
@@ -232,8 +237,11 @@ def build_protocol(suite: Suite, preset: dict[str, Any], sets: dict[str, dict[st
     except (TypeError, ValueError) as e:
         raise ExperimentError(str(e)) from None
     check_method_options(sets)
-    for key in ("steps_per_task", "eval_every", "n_eval_episodes", "checkpoint_every"):
+    for key in ("steps_per_task", "eval_every", "n_eval_episodes", "checkpoint_every",
+                "n_final_episodes"):
         value = runner.get(key)
+        if key == "n_final_episodes" and value is None:
+            continue
         if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
             raise ExperimentError(f"{key} must be a positive integer, got {value!r}")
     episode = suite.timing.episode_steps
