@@ -24,8 +24,9 @@ from lrlbench.cli.common import UserError
 from lrlbench.cli.export import export
 from lrlbench.cli.report import report
 from lrlbench.db import EvalRow, JobSpec, Provenance, Store, TrainRow
+from lrlbench.report.calibrate import calibrate
 from lrlbench.report.compare import against_paper, split_against
-from lrlbench.report.frames import load_results
+from lrlbench.report.frames import ReportError, load_results
 from lrlbench.report.learning import learning_table
 from lrlbench.report.tables import forgetting_table, method_table, rich_table
 from lrlbench.report.transfer import forward_transfer
@@ -306,3 +307,55 @@ def test_export_missing_extra_names_the_install(url: str, tmp_path: Path,
     assert "pip install 'lrlbench[mlflow]'" in user_error(
         run_export("--to", "mlflow", "sqlite:///x.db", "--db", url))
     assert "unknown --to 'wandb'" in user_error(run_export("--to", "wandb", "x", "--db", url))
+
+
+# -- calibration ---------------------------------------------------------------------------------
+
+def reference_run(store: Store, exp: int, task: str, seed: int, returns: Sequence[float],
+                  std: float) -> None:
+    """A done reference run evaluated every S/4 steps (returns at 0, 25, 50, 75, 100)."""
+    store.add_jobs(exp, [JobSpec("reference", task, (task,), seed)])
+    job = store.claim_job(exp, "w", 60.0)
+    kinds = ["initial", "periodic", "periodic", "periodic", "final"]
+    rows = [EvalRow(kind, -1 if kind == "initial" else 0, 0, task, n * S // 4, float(r), std,
+                    float(r >= 900), 10) for n, (kind, r) in enumerate(zip(kinds, returns,
+                                                                             strict=True))]
+    assert store.write_evaluations(job.id, job.attempt, rows)
+    assert store.finish_job(job.id, job.attempt)
+
+
+def test_calibrate_picks_the_fastest_tasks_their_budget_and_the_final_episodes(
+        tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'cal.sqlite'}"
+    store = Store(url)
+    store.init_schema()
+    exp = store.get_or_create_experiment("cal", {"sac": {"steps_per_task": S},
+                                                 "eval_every": S // 4}, provenance=PROV)
+    curves = {"T0": [[0, 500, 950, 1000, 1000]] * 3,  # every seed from 50 on
+              # every seed ≥ 900 at 25, but seed 2 dips at 50: at 75 and 100 again
+              "T1": [[0, 950, 1000, 1000, 1000], [0, 950, 1000, 950, 1000],
+                     [0, 950, 800, 950, 1000]],
+              "T2": [[0, 1000, 1000, 1000, 1000]] * 2 + [[0, 100, 200, 300, 400]]}  # one never
+    for task, runs in curves.items():
+        for seed, returns in enumerate(runs):
+            reference_run(store, exp, task, seed, returns, std=200.0)
+    store.close()
+    c = calibrate(load_results(url, "cal"), n_tasks=2)
+    assert c.tasks == ["T0", "T1"] and c.steps_per_task == 75
+    budgets = dict(zip(c.frame.task, c.frame.budget, strict=True))
+    assert budgets["T0"] == 50 and budgets["T1"] == 75 and np.isnan(budgets["T2"])
+    # std 200 and range 1000 (initial 0 to best 1000): (200 / (0.05 · 1000))² = 16 episodes.
+    assert c.span == 1000 and c.within_std == 200 and c.n_final_episodes == 16
+    assert "initial evaluation" in c.low_basis
+    with pytest.raises(ReportError, match=r"only 2 task\(s\) \(T0, T1\) reach 900 on every "
+                       r"one of ≥ 3 seeds; 3 are needed"):
+        calibrate(load_results(url, "cal"), n_tasks=3)
+    result = run_cli("--calibrate", "--calibrate-tasks", "2", "--db", url, "--format", "md")
+    assert result.exit_code == 0, result.output
+    assert "protocol: tasks T0, T1, steps_per_task 75, n_final_episodes 16" in result.stdout
+
+
+def test_calibrate_without_reference_runs_is_one_line(url: str) -> None:
+    lone = load_results(url).select(["sac"])
+    with pytest.raises(ReportError, match="no reference runs in experiment 'exp'"):
+        calibrate(lone)

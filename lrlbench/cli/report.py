@@ -45,6 +45,12 @@ def report(
     comparisons: Annotated[bool, typer.Option(
         "--comparisons", help="rliable's optimality gap per method and probability of "
         "improvement per pair, 95 % CIs, on final return / --threshold.")] = False,
+    calibrate: Annotated[bool, typer.Option(
+        "--calibrate", help="From the reference runs: the --calibrate-tasks fastest learners, "
+        "the steps at which every seed passes --threshold, and the final evaluation episodes "
+        "a p needs (standard error ≤ 5 % of the task's return range).")] = False,
+    calibrate_tasks: Annotated[int, typer.Option(
+        "--calibrate-tasks", help="Tasks of the calibrated protocol.")] = 3,
     threshold: Annotated[float, typer.Option(
         "--threshold", help="Return that counts as learned (--learning, --fig learning); "
         "the score unit of --comparisons and --fig profiles.")] = 900.0,
@@ -78,14 +84,15 @@ def report(
     from lrlbench.report.figures import check_path
     from lrlbench.report.frames import ReportError, load_results
 
-    _check_options((table, fig, learning, forgetting, comparisons), forgetting_over, ft_basis,
-                   against, fmt, out)
+    _check_options((table, fig, learning, forgetting, comparisons, calibrate), forgetting_over,
+                   ft_basis, against, fmt, out)
     methods = None if not algo or "all" in algo else list(dict.fromkeys(algo))
     try:
         if fig is not None:
             out = check_path(out or Path("matrix.png" if fig == "matrix" else f"fig{fig}.png"))
         results = load_results(db_url(db), experiment,
-                               periodic=table or learning or fig in ("3", "learning"))
+                               periodic=table or learning or calibrate
+                               or fig in ("3", "learning"))
         if fig is not None:
             _figure(results, methods, order, fig, out, strict, threshold)
         elif learning:
@@ -93,6 +100,11 @@ def report(
 
             t = learning_table(results, threshold)
             _emit(t.title, HEADERS, t.cells(), t.frame, [n for n in (t.note,) if n], fmt, out)
+        elif calibrate:
+            from lrlbench.report import calibrate as cal
+
+            c = cal.calibrate(results, n_tasks=calibrate_tasks, threshold=threshold)
+            _emit(c.title, cal.HEADERS, c.cells(), c.frame, c.notes(), fmt, out)
         elif forgetting:
             _forgetting(results, methods, order, fmt, out)
         elif comparisons:
@@ -105,10 +117,10 @@ def report(
         raise UserError(str(e)) from None
 
 
-def _check_options(mode: tuple[bool, str | None, bool, bool, bool], forgetting_over: str,
+def _check_options(mode: tuple[bool, str | None, bool, bool, bool, bool], forgetting_over: str,
                    ft_basis: str, against: str | None, fmt: str, out: Path | None) -> None:
-    """One mode (--table, --fig, --learning, --forgetting, --comparisons), and every value
-    valid for it, before any database is opened."""
+    """One mode (--table, --fig, --learning, --forgetting, --comparisons, --calibrate), and
+    every value valid for it, before any database is opened."""
     from lrlbench.metrics import FORGETTING_OVER
     from lrlbench.report.figures import FIGURES
     from lrlbench.report.tables import FORMATS
@@ -116,10 +128,11 @@ def _check_options(mode: tuple[bool, str | None, bool, bool, bool], forgetting_o
 
     table, fig = mode[0], mode[1]
     modes = [n for n, on in zip(("--table", "--fig", "--learning", "--forgetting",
-                                 "--comparisons"), mode, strict=True) if on not in (False, None)]
+                                 "--comparisons", "--calibrate"), mode, strict=True)
+             if on not in (False, None)]
     if len(modes) != 1:
         raise UserError(f"choose one of --table, --fig {'|'.join(FIGURES)}, --learning, "
-                        f"--forgetting or --comparisons")
+                        f"--forgetting, --comparisons or --calibrate")
     if fig is not None and fig not in FIGURES:
         raise UserError(f"unknown figure {fig!r}; valid: {', '.join(FIGURES)}")
     if fmt not in FORMATS:

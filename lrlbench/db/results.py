@@ -96,6 +96,8 @@ class Finals:
     written: np.ndarray
     task_ids: np.ndarray
     initial_success: np.ndarray
+    p_std: np.ndarray
+    """The within-evaluation std of each p[i, j] over its episodes (n, K, K)."""
 
     def take(self, job_ids: Sequence[int] | np.ndarray) -> Finals:
         """The rows of these jobs, in this order, trimmed to their largest K."""
@@ -103,7 +105,8 @@ class Finals:
         k = int((self.task_ids[rows] != "").sum(axis=1).max()) if len(rows) else 0
         return Finals(self.job_ids[rows], self.p[rows, :k, :k], self.success[rows, :k, :k],
                       self.initial[rows, :k], self.written[rows, :k, :k],
-                      self.task_ids[rows, :k], self.initial_success[rows, :k])
+                      self.task_ids[rows, :k], self.initial_success[rows, :k],
+                      self.p_std[rows, :k, :k])
 
 
 @dataclass(frozen=True)
@@ -116,6 +119,8 @@ class Curves:
     step: np.ndarray
     mean_return: np.ndarray
     success: np.ndarray
+    std_return: np.ndarray
+    """Within-evaluation std over the evaluation's episodes."""
 
 
 @dataclass(frozen=True)
@@ -235,17 +240,19 @@ def _ends_query(experiment_id: int) -> Select[Any]:
     ranked = (select(Evaluation.job_id, type_coerce(Evaluation.kind, String).label("kind"),
                      Evaluation.trained_task_index.label("i"),
                      Evaluation.eval_task_index.label("j"), Evaluation.mean_return,
-                     Evaluation.success_rate, latest_first.label("rank"))
+                     Evaluation.success_rate, Evaluation.std_return, latest_first.label("rank"))
               .where(_of_experiment(experiment_id),
                      Evaluation.kind.in_([EvalKind.INITIAL, EvalKind.FINAL]))
               .subquery())
     return (select(ranked.c.job_id, ranked.c.kind, ranked.c.i, ranked.c.j,
-                   ranked.c.mean_return, ranked.c.success_rate).where(ranked.c.rank == 1))
+                   ranked.c.mean_return, ranked.c.success_rate, ranked.c.std_return)
+            .where(ranked.c.rank == 1))
 
 
 def _curves_query(experiment_id: int) -> Select[Any]:
     return (select(Evaluation.job_id, Evaluation.trained_task_index, Evaluation.eval_task_index,
-                   Evaluation.global_step, Evaluation.mean_return, Evaluation.success_rate)
+                   Evaluation.global_step, Evaluation.mean_return, Evaluation.success_rate,
+                   Evaluation.std_return)
             .where(_of_experiment(experiment_id), Evaluation.kind == EvalKind.PERIODIC)
             .order_by(Evaluation.job_id, Evaluation.global_step, Evaluation.id))
 
@@ -267,31 +274,34 @@ def _finals(jobs: list[ResultJob], rows: list[tuple[Any, ...]]) -> Finals:
     n, k = len(jobs), max((len(j.order) for j in jobs), default=0)
     ids = np.array([j.id for j in jobs], dtype=np.int64)
     p, success = np.full((n, k, k), np.nan), np.full((n, k, k), np.nan)
+    p_std = np.full((n, k, k), np.nan)
     initial, written = np.full((n, k), np.nan), np.zeros((n, k, k), bool)
     initial_success = np.full((n, k), np.nan)
     task_ids = np.full((n, k), "", dtype=object)
     for row, job in enumerate(jobs):
         task_ids[row, :len(job.order)] = job.order
     if rows:
-        job_id, kind, i, j, mean_return, success_rate = (np.asarray(c) for c in zip(*rows,
-                                                                                    strict=True))
+        job_id, kind, i, j, mean_return, success_rate, std_return = (
+            np.asarray(c) for c in zip(*rows, strict=True))
         at = np.searchsorted(ids, job_id.astype(np.int64))
         i, j = i.astype(np.int64), j.astype(np.int64)
         final = kind == EvalKind.FINAL.value
         cells = (at[final], i[final], j[final])
         p[cells] = mean_return[final].astype(float)
         success[cells] = success_rate[final].astype(float)
+        p_std[cells] = std_return[final].astype(float)
         written[cells] = True
         initial[at[~final], j[~final]] = mean_return[~final].astype(float)
         initial_success[at[~final], j[~final]] = success_rate[~final].astype(float)
-    return Finals(ids, p, success, initial, written, task_ids, initial_success)
+    return Finals(ids, p, success, initial, written, task_ids, initial_success, p_std)
 
 
 def _curves(rows: list[tuple[Any, ...]]) -> Curves:
     if not rows:
         empty = np.zeros(0, np.int64)
-        return Curves(empty, empty, empty, empty, np.zeros(0), np.zeros(0))
-    job_id, i, j, step, mean_return, success = zip(*rows, strict=True)
+        return Curves(empty, empty, empty, empty, np.zeros(0), np.zeros(0), np.zeros(0))
+    job_id, i, j, step, mean_return, success, std_return = zip(*rows, strict=True)
     return Curves(np.asarray(job_id, np.int64), np.asarray(i, np.int64),
                   np.asarray(j, np.int64), np.asarray(step, np.int64),
-                  np.asarray(mean_return, float), np.asarray(success, float))
+                  np.asarray(mean_return, float), np.asarray(success, float),
+                  np.asarray(std_return, float))

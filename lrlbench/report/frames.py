@@ -230,25 +230,29 @@ class Results:
     @property
     def evaluations(self) -> pd.DataFrame:
         """The selected jobs' evaluations, long: job_id, kind, i (trained position, −1 initial),
-        j (evaluated position), x (position on the training axis), mean_return, success."""
+        j (evaluated position), x (position on the training axis), mean_return, success,
+        std_return (within the evaluation, over its episodes; NaN for initial rows)."""
         ends = self.ends.take(self.jobs.index.to_numpy())
         n, i, j = np.nonzero(ends.written)
         initial_n, initial_j = np.nonzero(~np.isnan(ends.initial))
         parts = [pd.DataFrame({"job_id": ends.job_ids[initial_n], "kind": "initial", "i": -1,
                                "j": initial_j, "x": 0,
                                "mean_return": ends.initial[initial_n, initial_j],
-                               "success": ends.initial_success[initial_n, initial_j]}),
+                               "success": ends.initial_success[initial_n, initial_j],
+                               "std_return": np.nan}),
                  pd.DataFrame({"job_id": ends.job_ids[n], "kind": "final", "i": i, "j": j,
                                "x": (i + 1) * self.steps_per_task,
                                "mean_return": ends.p[n, i, j],
-                               "success": ends.success[n, i, j]})]
+                               "success": ends.success[n, i, j],
+                               "std_return": ends.p_std[n, i, j]})]
         if self.curves is not None:
             c = self.curves
             mine = np.isin(c.job_id, ends.job_ids)
             parts.append(pd.DataFrame({"job_id": c.job_id[mine], "kind": "periodic",
                                        "i": c.i[mine], "j": c.j[mine], "x": c.step[mine],
                                        "mean_return": c.mean_return[mine],
-                                       "success": c.success[mine]}))
+                                       "success": c.success[mine],
+                                       "std_return": c.std_return[mine]}))
         return pd.concat(parts, ignore_index=True)
 
 
