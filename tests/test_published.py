@@ -25,7 +25,8 @@ RESULTS = Path(__file__).parents[1] / "results"
 PUBLISHED = RESULTS / "reference-paper.sqlite"
 JOB = ("reference", "T1", 0)
 RERUN = ["run", "--algo", "reference", "--preset", "paper", "--seeds", "1", "--tasks", "T1",
-         "--workers", "1", "--set", "runner.n_eval_episodes=10", "--experiment", "rerun"]
+         "--workers", "1", "--set", "runner.n_eval_episodes=10", "--precision", "fp32",
+         "--experiment", "rerun"]
 NUMBERS = ("select e.kind, e.trained_task_index, e.eval_task_id, e.global_step, e.mean_return, "
            "e.std_return, e.success_rate, e.n_episodes from evaluations e join jobs j on "
            "j.id = e.job_id where j.method = ? and j.order_id = ? and j.seed = ? "
