@@ -85,10 +85,11 @@ def job(core: int, task: str, device: str, precision: str, warmup: int, steps: i
 
 
 def time_update(update: Any, device: str, n: int) -> tuple[float, float | None]:
-    """Seconds per call of `update(0)`: wall (synchronised at the end) and, on a GPU, the time
-    between CUDA events recorded around the calls."""
+    """Seconds per call of `update(0, metrics=False)` (as the training loop calls it between
+    episode ends: no host sync): wall (synchronised at the end) and, on a GPU, the time between
+    CUDA events recorded around the calls."""
     for _ in range(WARM_UPDATES):
-        update(0)
+        update(0, metrics=False)
     sync(device)
     events = None
     if device.startswith("cuda"):
@@ -96,7 +97,7 @@ def time_update(update: Any, device: str, n: int) -> tuple[float, float | None]:
         events[0].record()
     t0 = time.perf_counter()
     for _ in range(n):
-        update(0)
+        update(0, metrics=False)
     if events is not None:
         events[1].record()
     sync(device)

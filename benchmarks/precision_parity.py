@@ -26,6 +26,7 @@ from scipy import stats
 from lrlbench import metrics
 from lrlbench.db.connection import database_url
 from lrlbench.report.frames import load_results
+from lrlbench.report.learning import reference_curves
 
 THRESHOLD = 900.0
 
@@ -50,16 +51,15 @@ class Arm:
 def load_arm(spec: str, task: str) -> Arm:
     """``DB:EXPERIMENT``'s complete reference runs of ``task``."""
     path, _, experiment = spec.rpartition(":")
-    refs = load_results(database_url(path), experiment).reference_runs()
-    refs = refs.only(refs.complete_ids())
-    jobs = refs.jobs.index[refs.jobs.order.str[0] == task]
-    ev = refs.evaluations[refs.evaluations.job_id.isin(jobs)].sort_values(["job_id", "x"])
+    refs, ev = reference_curves(load_results(database_url(path), experiment))
+    ev = ev[ev.task == task]
+    jobs = ev.job_id.unique()
     curves = [g for _, g in ev.groupby("job_id")]
     n = max(len(g) for g in curves)
     steps, returns = np.full((len(curves), n), np.nan), np.full((len(curves), n), np.nan)
     for row, g in enumerate(curves):
         steps[row, : len(g)], returns[row, : len(g)] = g.x, g.mean_return
-    return Arm(steps, returns, refs.ends.take(np.asarray(jobs)).p[:, 0, 0])
+    return Arm(steps, returns, refs.ends.take(jobs).p[:, 0, 0])
 
 
 def welch_ci(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:

@@ -46,7 +46,7 @@ from lrlbench.envs import FlatEnv
 from lrlbench.methods.registry import available, get
 from lrlbench.runner import checkpoint
 from lrlbench.runner.engine import LifelongRun, MemorySink, Schedule, task_envs
-from lrlbench.sac.agent import SACAgent
+from lrlbench.sac.agent import SACAgent, to_device
 from lrlbench.sac.config import SACConfig
 from lrlbench.sac.hooks import Method
 
@@ -112,17 +112,6 @@ def placements(root: object) -> list[tuple[str, torch.device]]:
 def off_cuda(root: object) -> list[str]:
     """Paths of the tensors and generators reachable from `root` that are not on a GPU."""
     return [path for path, device in placements(root) if device.type != "cuda"]
-
-
-def to_cpu(obj: Any) -> Any:
-    """A nested state with every tensor copied to the CPU."""
-    if isinstance(obj, torch.Tensor):
-        return obj.cpu()
-    if isinstance(obj, dict):
-        return {k: to_cpu(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return type(obj)(to_cpu(v) for v in obj)
-    return obj
 
 
 def finite_metrics(sink: MemorySink) -> bool:
@@ -204,9 +193,10 @@ def test_a_cuda_agent_starts_from_the_cpu_agents_networks(name: str) -> None:
                       method=get(name).build())
     on_gpu = SACAgent(FlatEnv.observation_dim, FlatEnv.action_dim, 2, ON_CUDA, seed=3,
                       method=get(name).build())
-    assert_same(to_cpu(on_gpu.actor.state_dict()), on_cpu.actor.state_dict())
+    cpu = torch.device("cpu")
+    assert_same(to_device(dict(on_gpu.actor.state_dict()), cpu), dict(on_cpu.actor.state_dict()))
     for cpu_critic, gpu_critic in zip(on_cpu.critics, on_gpu.critics, strict=True):
-        assert_same(to_cpu(gpu_critic.state_dict()), cpu_critic.state_dict())
+        assert_same(to_device(dict(gpu_critic.state_dict()), cpu), dict(cpu_critic.state_dict()))
 
 
 @CUDA

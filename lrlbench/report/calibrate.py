@@ -28,7 +28,7 @@ import numpy as np
 import pandas as pd
 
 from lrlbench.report.frames import ReportError, Results
-from lrlbench.report.learning import THRESHOLD
+from lrlbench.report.learning import THRESHOLD, reference_curves
 
 SE_FRACTION = 0.05
 STD_QUANTILE = 0.9
@@ -82,14 +82,12 @@ HEADERS = ("task", "seeds", "budget", "random", "best", "std p90")
 def calibrate(results: Results, *, n_tasks: int = 3, threshold: float = THRESHOLD,
               min_seeds: int = 3, se_fraction: float = SE_FRACTION) -> Calibration:
     """A ReportError when fewer than `n_tasks` tasks are learned on `min_seeds` seeds."""
-    refs = results.reference_runs()
-    refs = refs.only(refs.complete_ids())
-    if refs.jobs.empty:
-        raise ReportError(f"no reference run in experiment {results.experiment!r} is "
-                          "complete yet")
-    ev = refs.evaluations
-    ev = ev.assign(task=ev.job_id.map(refs.jobs.order.str[0]))
-    low, basis = _random_reference(results, ev)
+    refs, ev = reference_curves(results)
+    low = results.random_returns()
+    basis = "the random runs' final return"
+    if low is None:
+        low = ev[ev.kind == "initial"].groupby("task").mean_return.mean()
+        basis = "the reference runs' initial evaluation (no random runs in the experiment)"
     rows = []
     for task, group in ev.groupby("task", sort=False):
         curves = group.pivot_table(index="job_id", columns="x", values="mean_return")
@@ -124,16 +122,3 @@ def _budget(curves: pd.DataFrame, threshold: float) -> float:
         if ok[n] and ok[n + 1]:
             return float(steps[n])
     return np.nan
-
-
-def _random_reference(results: Results, ev: pd.DataFrame) -> tuple[pd.Series, str]:
-    """Per task: the random runs' mean final return, else the reference runs' initial one."""
-    randoms = results.jobs.index[(results.jobs.method == "random") & results.jobs.complete]
-    if randoms.size:
-        finals = results.ends.take(randoms.to_numpy())
-        last, _ = results.final_rows(finals)
-        return (pd.Series(last.ravel(), index=finals.task_ids.ravel()).groupby(level=0).mean(),
-                "the random runs' final return")
-    initial = ev[ev.kind == "initial"]
-    return (initial.groupby("task").mean_return.mean(),
-            "the reference runs' initial evaluation (no random runs in the experiment)")

@@ -183,6 +183,16 @@ class Results:
                               f"with lrlbench run --algo reference")
         return replace(self, jobs=self.jobs[self.jobs.method == REFERENCE_RUN])
 
+    def random_returns(self) -> pd.Series | None:
+        """Per task id, the complete `random` runs' mean final return (the lower reference of
+        normalised scores); None when the experiment has none."""
+        randoms = self.jobs.index[(self.jobs.method == "random") & self.jobs.complete]
+        if not randoms.size:
+            return None
+        finals = self.ends.take(randoms.to_numpy())
+        last, _ = self.final_rows(finals)
+        return pd.Series(last.ravel(), index=finals.task_ids.ravel()).groupby(level=0).mean()
+
     def final_rows(self, finals: Finals) -> tuple[np.ndarray, np.ndarray]:
         """Returns and success (n, K) at the end of each job of `finals`: the last row of p,
         row 0 for the multitask upper bound (its only row)."""

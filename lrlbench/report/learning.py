@@ -62,7 +62,9 @@ def _k(steps: float) -> str:
     return "n/a" if np.isnan(steps) else f"{steps / 1e3:.1f}k"
 
 
-def _reference_curves(results: Results) -> tuple[Results, pd.DataFrame]:
+def reference_curves(results: Results) -> tuple[Results, pd.DataFrame]:
+    """The complete reference runs, and their evaluations (`Results.evaluations`) by job and
+    step with each run's task id; a ReportError when none is complete."""
     refs = results.reference_runs()
     done = refs.complete_ids()
     if done.size == 0:
@@ -75,7 +77,7 @@ def _reference_curves(results: Results) -> tuple[Results, pd.DataFrame]:
 
 def learning_table(results: Results, threshold: float = THRESHOLD) -> LearningTable:
     """Per task of the reference runs; a ReportError when the experiment has none complete."""
-    refs, ev = _reference_curves(results)
+    refs, ev = reference_curves(results)
     point = ev.groupby("job_id").cumcount().to_numpy()
     jobs = ev.job_id.unique()
     row = np.searchsorted(jobs, ev.job_id.to_numpy())
@@ -107,7 +109,7 @@ def _task_key(task: str) -> tuple[int, str]:
 def figure_learning(results: Results, threshold: float = THRESHOLD) -> Figure:
     """A panel per task: the reference runs' mean return along training, ± std over seeds,
     the threshold dashed."""
-    _, ev = _reference_curves(results)
+    _, ev = reference_curves(results)
     curves = ev.groupby(["task", "x"]).mean_return.agg(["mean", "std", "count"])
     tasks = sorted(ev.task.unique(), key=_task_key)
     fig, axes = grid(len(tasks), 5, (3.0, 2.4), sharex=True, sharey=True)

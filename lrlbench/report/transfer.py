@@ -112,12 +112,7 @@ def _return_scale(results: Results, ref_ids: np.ndarray, ref_curves: pd.DataFram
                   ) -> tuple[pd.Series, pd.Series]:
     """Per task id: the random reference's return (0) and the reference runs' best (1)."""
     high = ref_curves.groupby(["task_id", "job_id"]).y.max().groupby(level="task_id").mean()
-    randoms = results.jobs.index[(results.jobs.method == "random") & results.jobs.complete]
-    if randoms.size:
-        finals = results.ends.take(randoms.to_numpy())
-        last, _ = results.final_rows(finals)
-        low = pd.Series(last.ravel(), index=finals.task_ids.ravel()).groupby(level=0).mean()
-    else:
-        first = ref_curves[ref_curves.t == 0]
-        low = first.groupby("task_id").y.mean()
+    low = results.random_returns()
+    if low is None:
+        low = ref_curves[ref_curves.t == 0].groupby("task_id").y.mean()
     return low, high

@@ -237,10 +237,11 @@ def build_protocol(suite: Suite, preset: dict[str, Any], sets: dict[str, dict[st
     except (TypeError, ValueError) as e:
         raise ExperimentError(str(e)) from None
     check_method_options(sets)
+    optional = {"n_final_episodes"}  # None: as n_eval_episodes
     for key in ("steps_per_task", "eval_every", "n_eval_episodes", "checkpoint_every",
-                "n_final_episodes"):
+                *optional):
         value = runner.get(key)
-        if key == "n_final_episodes" and value is None:
+        if value is None and key in optional:
             continue
         if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
             raise ExperimentError(f"{key} must be a positive integer, got {value!r}")
@@ -266,14 +267,16 @@ def job_memory_bytes(protocol: Protocol, n_tasks: int) -> int:
 
 def check_device(device: str) -> None:
     """Refuse a CUDA device (or index) this machine does not have, in one line."""
-    if device.startswith("cuda"):
-        import torch
+    import torch
 
-        index = int(device.partition(":")[2] or 0)
-        if not torch.cuda.is_available() or index >= torch.cuda.device_count():
-            found = torch.cuda.device_count() if torch.cuda.is_available() else 0
-            raise ExperimentError(f"sac.device = {device!r}, but this machine has {found} CUDA "
-                                  "device(s); use sac.device=cpu")
+    from lrlbench.sac.agent import resolve_device
+
+    try:
+        resolve_device(device)
+    except RuntimeError:
+        found = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        raise ExperimentError(f"sac.device = {device!r}, but this machine has {found} CUDA "
+                              "device(s); use sac.device=cpu") from None
 
 
 def check_resources(protocol: Protocol, n_tasks: int, workers: int) -> None:

@@ -52,7 +52,7 @@ class SACAgent:
         self.num_tasks = num_tasks
         self.config = config
         self.method = Method() if method is None else method
-        self.device = _resolve_device(config.device)
+        self.device = resolve_device(config.device)
         # Separate streams for initialisation, torch sampling and numpy sampling.
         seeds = np.random.SeedSequence(seed)
         init_seed, torch_seed = (int(s) for s in seeds.generate_state(2, dtype=np.uint64))
@@ -410,7 +410,9 @@ def _adam(params: Any, lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(params, lr=lr, fused=True)
 
 
-def _resolve_device(name: str) -> torch.device:
+def resolve_device(name: str) -> torch.device:
+    """The torch device `name` names; a RuntimeError if it is a CUDA device this machine lacks
+    (the one check: `runner.experiment.check_device` turns it into a user's one-line error)."""
     device = torch.device(name)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise RuntimeError(
