@@ -1,6 +1,6 @@
 """`lrlbench report`: Table 1 (alone or beside the paper's or another database's), the
-reference runs' learning table, the per-task forgetting table, rliable's comparisons, or one
-figure.
+reference runs' learning table, the per-task forgetting table, rliable's comparisons, the
+paper's claims tested, or one figure.
 
 Read-only: the database is never created or modified. Everything that leaves nothing to show
 (no database, no experiment, no complete run, mixed numbers of tasks; with --strict, jobs of
@@ -49,6 +49,9 @@ def report(
         "--calibrate", help="From the reference runs: the --calibrate-tasks fastest learners, "
         "the steps at which every seed passes --threshold, and the final evaluation episodes "
         "a p needs (standard error ≤ 5 % of the task's return range).")] = False,
+    claims: Annotated[bool, typer.Option(
+        "--claims", help="The paper's claims (§6.3, §7), each a statistic with a 95 % "
+        "bootstrap CI and a verdict: supported, contradicted or not resolvable.")] = False,
     calibrate_tasks: Annotated[int, typer.Option(
         "--calibrate-tasks", help="Tasks of the calibrated protocol.")] = 3,
     threshold: Annotated[float, typer.Option(
@@ -84,14 +87,15 @@ def report(
     from lrlbench.report.figures import check_path
     from lrlbench.report.frames import ReportError, load_results
 
-    _check_options((table, fig, learning, forgetting, comparisons, calibrate), forgetting_over,
+    _check_options((table, fig, learning, forgetting, comparisons, calibrate, claims),
+                   forgetting_over,
                    ft_basis, against, fmt, out)
     methods = None if not algo or "all" in algo else list(dict.fromkeys(algo))
     try:
         if fig is not None:
             out = check_path(out or Path("matrix.png" if fig == "matrix" else f"fig{fig}.png"))
         results = load_results(db_url(db), experiment,
-                               periodic=table or learning or calibrate
+                               periodic=table or learning or calibrate or claims
                                or fig in ("3", "learning"))
         if fig is not None:
             _figure(results, methods, order, fig, out, strict, threshold)
@@ -105,6 +109,8 @@ def report(
 
             c = cal.calibrate(results, n_tasks=calibrate_tasks, threshold=threshold)
             _emit(c.title, cal.HEADERS, c.cells(), c.frame, c.notes(), fmt, out)
+        elif claims:
+            _claims(results, order, threshold, fmt, out)
         elif forgetting:
             _forgetting(results, methods, order, fmt, out)
         elif comparisons:
@@ -117,9 +123,11 @@ def report(
         raise UserError(str(e)) from None
 
 
-def _check_options(mode: tuple[bool, str | None, bool, bool, bool, bool], forgetting_over: str,
+def _check_options(mode: tuple[bool, str | None, bool, bool, bool, bool, bool],
+                   forgetting_over: str,
                    ft_basis: str, against: str | None, fmt: str, out: Path | None) -> None:
-    """One mode (--table, --fig, --learning, --forgetting, --comparisons, --calibrate), and
+    """One mode (--table, --fig, --learning, --forgetting, --comparisons, --calibrate,
+    --claims), and
     every value valid for it, before any database is opened."""
     from lrlbench.metrics import FORGETTING_OVER
     from lrlbench.report.figures import FIGURES
@@ -128,11 +136,11 @@ def _check_options(mode: tuple[bool, str | None, bool, bool, bool, bool], forget
 
     table, fig = mode[0], mode[1]
     modes = [n for n, on in zip(("--table", "--fig", "--learning", "--forgetting",
-                                 "--comparisons", "--calibrate"), mode, strict=True)
+                                 "--comparisons", "--calibrate", "--claims"), mode, strict=True)
              if on not in (False, None)]
     if len(modes) != 1:
         raise UserError(f"choose one of --table, --fig {'|'.join(FIGURES)}, --learning, "
-                        f"--forgetting, --comparisons or --calibrate")
+                        f"--forgetting, --comparisons, --calibrate or --claims")
     if fig is not None and fig not in FIGURES:
         raise UserError(f"unknown figure {fig!r}; valid: {', '.join(FIGURES)}")
     if fmt not in FORMATS:
@@ -203,6 +211,29 @@ def _comparisons(results: Results, methods: list[str] | None, order: str | None,
     if _print_or_write(rich, out):
         return
     console.print(f"wrote {out} ({len(c.cells)} row(s))", highlight=False, soft_wrap=True)
+
+
+def _claims(results: Results, order: str | None, threshold: float, fmt: str,
+            out: Path | None) -> None:
+    """The claims' verdicts; on the terminal one section per claim, its tests as rows."""
+    from lrlbench.report.claims import HEADERS, claims_table
+    from lrlbench.report.render import Column, fitted
+
+    c = claims_table(results, order, threshold=threshold)
+    if fmt != "rich":
+        _emit(c.title, HEADERS, c.cells(), c.frame, c.notes, fmt, out)
+        return
+    sections: dict[str, list[list[str]]] = {}
+    for row in c.cells():
+        sections.setdefault(row[0], []).append(row[1:])
+    columns = [Column("test", 0, "left", wrap=True), Column("basis", 3, "left"),
+               Column("estimate [95 % CI]", 1), Column("bound", 2), Column("runs", 2),
+               Column("verdict", 0, "left", wrap=True)]
+    rich = fitted(c.title, columns, list(sections.items()), c.notes,
+                  console.width if out is None else 200)
+    if _print_or_write(rich, out):
+        return
+    console.print(f"wrote {out} ({len(c.verdicts)} test(s))", highlight=False, soft_wrap=True)
 
 
 def _against(results: Results, methods: list[str] | None, order: str | None, against: str,
