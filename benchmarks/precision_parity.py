@@ -16,12 +16,10 @@ over seeds of each arm) to --figure, and the verdict last.
 from __future__ import annotations
 
 import argparse
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from matplotlib.figure import Figure
-from scipy import stats
 
 from lrlbench import metrics
 from lrlbench.db.connection import database_url
@@ -62,16 +60,6 @@ def load_arm(spec: str, task: str) -> Arm:
     return Arm(steps, returns, refs.ends.take(jobs).p[:, 0, 0])
 
 
-def welch_ci(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
-    """Mean of b − a and its Welch 95 % confidence interval."""
-    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
-    se = math.sqrt(va + vb)
-    dof = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
-    half = stats.t.ppf(0.975, dof) * se
-    diff = float(b.mean() - a.mean())
-    return diff, diff - half, diff + half
-
-
 def first_range(arm: Arm, budget: float) -> tuple[float, float]:
     """The first steps' range over seeds; a seed that never reaches counts as after budget."""
     first = np.where(np.isnan(arm.first), budget + 1, arm.first)
@@ -83,7 +71,7 @@ def verdict(fp32: Arm, bf16: Arm, budget: float) -> tuple[list[str], bool]:
     lines, ok = [], True
     for name, a, b in (("final return", fp32.final, bf16.final),
                        ("curve mean", fp32.curve_mean, bf16.curve_mean)):
-        diff, lo, hi = welch_ci(a, b)
+        diff, lo, hi = metrics.welch_interval((b, a), (1.0, -1.0))
         holds = lo <= 0.0 <= hi
         ok &= holds
         lines.append(f"  {name:13} fp32 {a.mean():7.1f} ± {a.std(ddof=1):6.1f}  bf16 "

@@ -28,7 +28,8 @@ rliable 1.2.0 does not import with this project's pandas (its arch < 8 dependenc
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -281,6 +282,30 @@ def difference_with_ci(a: np.ndarray, b: np.ndarray, *, reps: int = BOOTSTRAP_RE
                                     np.asarray(a, float)[:, None], np.asarray(b, float)[:, None],
                                     reps=reps, seed=seed, confidence=confidence)
     return float(point), float(low), float(high)
+
+
+def welch_interval(samples: Sequence[np.ndarray], weights: Sequence[float], *,
+                   confidence: float = CONFIDENCE) -> tuple[float, float, float]:
+    """Σ w_i · mean(x_i) over independent samples (one value per run) and its
+    Welch–Satterthwaite t interval: (point, low, high). A difference of two means is weights
+    (1, −1). Unlike a percentile bootstrap, the t interval keeps its coverage with three runs
+    a side. low and high are NaN when a sample has fewer than two values; equal to the point
+    when every sample is constant."""
+    from scipy import stats  # here: it takes a third of a second to import
+
+    xs = [np.asarray(x, float) for x in samples]
+    if len(xs) != len(weights) or not xs:
+        raise ValueError(f"expected one weight per sample, got {len(weights)} for {len(xs)}")
+    point = float(sum(w * x.mean() for w, x in zip(weights, xs, strict=True)))
+    if min(x.size for x in xs) < 2:
+        return point, math.nan, math.nan
+    parts = [w * w * x.var(ddof=1) / x.size for w, x in zip(weights, xs, strict=True)]
+    variance = sum(parts)
+    if variance == 0:
+        return point, point, point
+    dof = variance ** 2 / sum(v * v / (x.size - 1) for v, x in zip(parts, xs, strict=True))
+    half = float(stats.t.ppf(0.5 + confidence / 2, dof)) * math.sqrt(variance)
+    return point, point - half, point + half
 
 
 def spearman(x: np.ndarray, y: np.ndarray) -> float:

@@ -51,7 +51,7 @@ def report(
         "a p needs (standard error ≤ 5 % of the task's return range).")] = False,
     claims: Annotated[bool, typer.Option(
         "--claims", help="The paper's claims (§6.3, §7), each a statistic with a 95 % "
-        "bootstrap CI and a verdict: supported, contradicted or not resolvable.")] = False,
+        "Welch interval and a verdict: supported, contradicted or not resolvable.")] = False,
     calibrate_tasks: Annotated[int, typer.Option(
         "--calibrate-tasks", help="Tasks of the calibrated protocol.")] = 3,
     threshold: Annotated[float, typer.Option(
