@@ -347,6 +347,8 @@ def test_calibrate_picks_the_fastest_tasks_their_budget_and_the_final_episodes(
     # std 200 and range 1000 (initial 0 to best 1000): (200 / (0.05 · 1000))² = 16 episodes.
     assert c.span == 1000 and c.within_std == 200 and c.n_final_episodes == 16
     assert "initial evaluation" in c.low_basis
+    # Over every task the narrowest range is T2's, 0 to (1000 + 1000 + 400) / 3 = 800: 25.
+    assert c.n_final_every_task == 25
     with pytest.raises(ReportError, match=r"only 2 task\(s\) \(T0, T1\) reach 900 on every "
                        r"one of ≥ 3 seeds; 3 are needed"):
         calibrate(load_results(url, "cal"), n_tasks=3)

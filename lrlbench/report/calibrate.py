@@ -16,7 +16,9 @@ From an experiment's single-task reference runs (one job per task and seed, eval
   initial evaluation, to the reference runs' best, as Continual World's FT normalises). The
   std is the 90th percentile of the chosen tasks' within-evaluation stds, so nine p's in ten
   meet the rule;
-* the **cost** of one job at that protocol, from the reference runs' measured steps/s.
+* the **cost** of one job at that protocol, from the reference runs' measured steps/s;
+* the same episode rule over **every** task, for a protocol of all of them (the `paper`
+  preset).
 """
 
 from __future__ import annotations
@@ -50,6 +52,9 @@ class Calibration:
     n_final_episodes: int
     job_minutes: float | None
     se_fraction: float
+    n_final_every_task: int
+    """The same rule over every task of the reference runs (for a protocol of all of them,
+    such as the `paper` preset)."""
 
     @property
     def title(self) -> str:
@@ -73,7 +78,9 @@ class Calibration:
                 f"a p's standard error: std {self.within_std:.0f} / √{self.n_final_episodes} "
                 f"= {se:.0f} ≤ {self.se_fraction:.0%} of the smallest return range "
                 f"{self.span:.0f} (random reference: {self.low_basis})",
-                f"one job: {len(self.tasks)} × {self.steps_per_task} steps, {cost}"]
+                f"one job: {len(self.tasks)} × {self.steps_per_task} steps, {cost}",
+                f"the same rule over every task ({len(self.frame)}, e.g. the paper preset): "
+                f"n_final_episodes {self.n_final_every_task}"]
 
 
 HEADERS = ("task", "seeds", "budget", "random", "best", "std p90")
@@ -105,13 +112,20 @@ def calibrate(results: Results, *, n_tasks: int = 3, threshold: float = THRESHOL
     chosen = learned.head(n_tasks)
     std = float(chosen.within_std.max())
     span = float((chosen.best - chosen.low).min())
-    n_final = max(1, math.ceil((std / (se_fraction * span)) ** 2))
+    n_final = _episodes(std, span, se_fraction)
+    n_every = _episodes(float(frame.within_std.max()), float((frame.best - frame.low).min()),
+                        se_fraction)
     steps = int(chosen.budget.max())
     speed = refs.jobs.steps_per_s[refs.jobs.order.str[0].isin(chosen.task)].mean()
     minutes = None if np.isnan(speed) else n_tasks * steps / speed / 60
     return Calibration(results.experiment, threshold, frame.reset_index(drop=True),
                        list(chosen.task), steps, std, span, basis, n_final, minutes,
-                       se_fraction)
+                       se_fraction, n_every)
+
+
+def _episodes(std: float, span: float, se_fraction: float) -> int:
+    """The fewest episodes whose standard error std/√n is ≤ se_fraction × span."""
+    return max(1, math.ceil((std / (se_fraction * span)) ** 2))
 
 
 def _budget(curves: pd.DataFrame, threshold: float) -> float:
