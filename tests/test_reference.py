@@ -1,8 +1,10 @@
 """Refactors change no number: today's code reproduces, bit for bit, a smoke run of every method
 and a short `lrlbench train` stored before the engine refactor (`tests/data/reference_smoke.json`,
-made by `tests/data/make_reference.py` at the commit it names). Methods whose computation was
-changed on purpose since are remade alone, each with its commit and reason (`made_by.remade`):
-A-GEM and GEM, whose past-task losses became one batched pass (issue 13)."""
+made by `tests/data/make_reference.py` at the commit it names). Jobs whose computation was
+changed on purpose since are remade alone, each method with its commit and reason
+(`made_by.remade`): A-GEM and GEM when their past-task losses became one batched pass (issue 13),
+then every method's smoke run when T0, which the smoke preset runs, was enlarged (issue 16).
+The `lrlbench train` curve (T3) is still the pre-refactor one."""
 
 from __future__ import annotations
 

@@ -49,9 +49,9 @@ def _broken(tmp_path: Path, old: str, new: str) -> Path:
 
 @pytest.mark.parametrize(("old", "new", "message"), [
     ("kp = 10.0", "", r"broken\.toml: claw\.kp: missing required field"),
-    ('type = "box", size = [0.045', 'type = "cone", size = [0.045',
+    ('type = "box", size = [0.05', 'type = "cone", size = [0.05',
      r"tasks\[0\]\.geoms\[0\]\.type: unknown geom type 'cone'; valid: box, cylinder, sphere"),
-    ("size = [0.045, 0.045, 0.02]", "size = [0.045, -0.045, 0.02]",
+    ("size = [0.05, 0.05, 0.02]", "size = [0.05, -0.05, 0.02]",
      r"tasks\[0\]\.geoms\[0\]\.size: every value must be in \(0, 1\]"),
     ('id = "T1"', 'id = "T0"', r"tasks\[1\]\.id: duplicate task id 'T0'"),
     ('forward = ["T0"', 'forward = ["T42"',
