@@ -34,7 +34,9 @@ CPU = ("select a.cpu from attempts a join jobs j on j.id = a.job_id join experim
 PUBLISHED = [
     pytest.param(RESULTS / "reference-paper.sqlite", "reference-paper", ("reference", "T1", 0),
                  ["run", "--algo", "reference", "--preset", "paper", "--seeds", "1",
-                  "--tasks", "T1", "--set", "runner.n_eval_episodes=10"], id="reference-T1-0"),
+                  "--tasks", "T1", "--set", "runner.n_eval_episodes=10",
+                  # made before the paper preset's 57 final episodes (the same numbers as unset)
+                  "--set", "runner.n_final_episodes=10"], id="reference-T1-0"),
     pytest.param(RESULTS / "quick.sqlite", "quick", ("sac", "forward", 0),
                  ["run", "--algo", "sac", "--preset", "quick", "--seeds", "1"],
                  id="quick-sac-forward-0"),
