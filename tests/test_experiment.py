@@ -21,10 +21,10 @@ from lrlbench.runner.experiment import (
 from lrlbench.sac.agent import SACAgent
 
 ROOT = Path(__file__).parent.parent
-# The smoke protocol's hash before steps_per_task moved from SACConfig to Protocol (commit
-# bc4e9b5): experiments made then keep their name and resume without --force.
-SMOKE_HASH_BEFORE_THE_ENGINE_REFACTOR = (
-    "7a60f8523c1d59bff34bf4dd899fa72b73d5164bdc5343032ba8e135784b333b")
+# The smoke protocol's hash: kept through the engine refactor (steps_per_task moved from
+# SACConfig to Protocol, bc4e9b5), so experiments made before it resume without --force; it
+# changed on purpose only with the suite (T0, T5, T7 enlarged, 02fe8e2).
+SMOKE_HASH = "20ecaf097aa434bf52b455e4c74ec8bd3abb67ea07ede17a13a2f9c4fdcecdc7"
 
 
 def smoke(sets: dict | None = None, steps: int | None = None) -> Protocol:
@@ -45,7 +45,7 @@ def test_the_stored_protocol_round_trips_and_keeps_its_hash() -> None:
     protocol = smoke({"ewc": {"reg_coef": 5.0}})
     again = Protocol.from_dict(protocol.to_dict(), SUITE)
     assert again == protocol and again.config_hash() == protocol.config_hash()
-    assert smoke().config_hash() == SMOKE_HASH_BEFORE_THE_ENGINE_REFACTOR
+    assert smoke().config_hash() == SMOKE_HASH
 
 
 def test_a_stored_protocol_with_an_option_this_version_rejects_is_refused_on_resume() -> None:
