@@ -56,11 +56,8 @@ def stored(db: Path, experiment: str, job: tuple[str, str, int]
 def test_a_published_job_reruns_to_its_stored_numbers(
         tmp_path: Path, db: Path, experiment: str, job: tuple[str, str, int],
         command: list[str]) -> None:
-    if not db.exists():
-        pytest.skip(f"{db.name} is not published yet")
     published, cpu = stored(db, experiment, job)
-    if not published:
-        pytest.skip(f"{db.name} has no finished job {job} yet")
+    assert published, f"{db} has no finished job {job} in experiment {experiment!r}"
     if cpu != cpu_model():
         pytest.skip(f"the job was computed on {cpu!r}; floating point kernels differ on "
                     f"{cpu_model()!r}")
