@@ -124,3 +124,15 @@ def test_ctrl_c_of_the_ray_driver_checkpoints_and_resume_finishes(tmp_path: Path
     assert resumed.returncode == 0, resumed.stderr
     assert rows(db, "select state, attempt from jobs") == [("done", 2)]
     assert rows(db, "select count(*) from evaluations where kind='final'") == [(4,)]
+
+
+def test_ray_tasks_start_no_job_after_the_deadline(tmp_path: Path, ray_address: str) -> None:
+    db = tmp_path / "runs.sqlite"
+    ray_args = ["--executor", "ray", "--ray-address", ray_address]
+    drained = lrlbench("run", "--algo", "random", "--orders", "2", *SMOKE, *ray_args,
+                       "--db", str(db), "--no-new-jobs-after", "0s")
+    assert drained.returncode == 6, drained.stdout + drained.stderr
+    assert rows(db, "select state, attempt from jobs") == [("pending", 0)] * 2
+    resumed = lrlbench("resume", "--db", str(db), *ray_args)
+    assert resumed.returncode == 0, resumed.stderr
+    assert rows(db, "select state, attempt from jobs") == [("done", 1)] * 2

@@ -100,8 +100,39 @@ def test_ctrl_c_checkpoints_and_resume_finishes(tmp_path):
     assert rows(db, "select count(*) from evaluations where kind='final'") == [(4,)]
 
 
+def test_no_new_jobs_after_leaves_the_grid_pending_exit_6_and_resume_finishes(tmp_path):
+    db = tmp_path / "runs.sqlite"
+    drained = lrlbench("run", "--algo", "random", "--orders", "2", *SMOKE, "--db", str(db),
+                       "--no-new-jobs-after", "0s")
+    assert drained.returncode == 6, drained.stdout + drained.stderr
+    assert "drained" in drained.stdout and "lrlbench resume --experiment" in drained.stdout
+    assert rows(db, "select state, attempt from jobs") == [("pending", 0)] * 2
+    assert rows(db, "select count(*) from evaluations") == [(0,)]
+    resumed = lrlbench("resume", "--db", str(db), "--no-new-jobs-after", "1h")
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert rows(db, "select state, attempt from jobs") == [("done", 1)] * 2
+
+
+@pytest.mark.slow
+def test_sigusr1_lets_the_running_job_finish_and_starts_no_other(tmp_path):
+    db = tmp_path / "runs.sqlite"
+    proc = subprocess.Popen([sys.executable, "-m", "lrlbench", "run", "--algo", "sac",
+                             "--orders", "2", *SMOKE, "--steps-per-task", "640",
+                             "--db", str(db)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    mid_task_worker(db, proc)  # the first job is past a mid-task checkpoint
+    proc.send_signal(signal.SIGUSR1)  # to the driver alone, as `kill -USR1 PID` does
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 6, out + err
+    assert "draining (SIGUSR1)" in out
+    states = rows(db, "select state, attempt from jobs order by id")
+    assert states == [("done", 1), ("pending", 0)]  # finished, not checkpointed and stopped
+
+
 @pytest.mark.parametrize(("args", "message"), [
     (["--algo", "ewk"], "unknown method 'ewk'; valid: all, "),
+    (["--algo", "sac", "--no-new-jobs-after", "90"],
+     "--no-new-jobs-after '90': give a duration with units, e.g. 90m"),
     (["--algo", "sac", "--tasks", "T0,T42"], "unknown task 'T42'; valid: T0"),
     (["--algo", "sac", "--order", "T3,T3"], "repeats task 'T3'"),
     (["--algo", "sac", "--set", "sac.batch_size"], "malformed --set 'sac.batch_size'"),

@@ -19,6 +19,7 @@ from lrlbench.cli.common import (
     check_shared_db,
     console,
     load_suite_or_fail,
+    parse_duration,
 )
 
 if TYPE_CHECKING:
@@ -44,6 +45,11 @@ ExecutorOption = Annotated[str, typer.Option(
 RayAddressOption = Annotated[str | None, typer.Option(
     help="Ray cluster to join: auto or HOST:PORT (default: start Ray on this machine).")]
 CpusPerJobOption = Annotated[int, typer.Option(help="CPU cores (torch threads) per job.")]
+NoNewJobsAfterOption = Annotated[str | None, typer.Option(
+    "--no-new-jobs-after", help="After this long (e.g. 2h30m, 90m, 45s) start no new job; "
+    "running jobs finish, and the run exits 6 if jobs are left (SIGUSR1 to a local run does "
+    "the same at once). For batch allocations and shared machines: a job stopped half-way "
+    "resumes only where its checkpoint survives.")]
 CheckpointDirOption = Annotated[Path | None, typer.Option(
     "--checkpoint-dir", help="Folder for checkpoints (default: beside a SQLite file, else "
     "./lrlbench-checkpoints), in a subfolder per database id; on a cluster, a shared "
@@ -139,6 +145,7 @@ def run(
         help="fp32, bf16, or auto: bf16 where this machine's CPU (or GPU) has native bf16, "
         "else fp32. Decided when the experiment is created and stored in its protocol "
         "(default: the preset's, fp32).")] = None,
+    no_new_jobs_after: NoNewJobsAfterOption = None,
 ) -> None:
     """Run (method × order × seed) jobs; running the same command again adds nothing.
 
@@ -146,7 +153,8 @@ def run(
     was written or started (a bad value or database); 3 some job failed (`lrlbench status`
     shows why; `resume --retry-failed` reruns it); 4 incomplete: workers died and left jobs
     unfinished (`lrlbench resume`); 5 the database was deleted, replaced or could not be
-    written, so the run stopped; 130 interrupted (`lrlbench resume` continues).
+    written, so the run stopped; 6 drained: --no-new-jobs-after (or SIGUSR1) came due with
+    jobs not started (`lrlbench resume`); 130 interrupted (`lrlbench resume` continues).
     """
     from lrlbench.runner.experiment import (
         ExperimentError,
@@ -158,6 +166,7 @@ def run(
         resolve_orders,
     )
 
+    deadline = _deadline(no_new_jobs_after)
     launch = Launch.check(executor, ray_address, cpus_per_job, workers, checkpoints)
     check_lease(lease_seconds)
     if experiment is not None:
@@ -191,7 +200,7 @@ def run(
         added = store.add_jobs(exp_id, grid.jobs())
         console.print(f"experiment [bold]{name}[/] in {store.display_url}: {added} new job(s), "
                       f"{len(grid.jobs())} in this grid", highlight=False)
-        _execute(store, url, exp_id, name, protocol, launch, cluster)
+        _execute(store, url, exp_id, name, protocol, launch, cluster, deadline)
 
 
 def resume(
@@ -209,6 +218,7 @@ def resume(
     require_same_code: Annotated[bool, typer.Option(
         "--require-same-code", help="Refuse (exit 2, nothing written) when finished jobs were "
         "computed by another code revision or an uncommitted tree.")] = False,
+    no_new_jobs_after: NoNewJobsAfterOption = None,
 ) -> None:
     """Continue every unfinished job of an experiment from its last checkpoint."""
     import dataclasses
@@ -217,6 +227,7 @@ def resume(
     from lrlbench.runner.checkpoint import CheckpointError, load
     from lrlbench.runner.experiment import ExperimentError, Protocol
 
+    deadline = _deadline(no_new_jobs_after)
     launch = Launch.check(executor, ray_address, cpus_per_job, workers, checkpoints)
     check_lease(lease_seconds)
     url = db_url(db)
@@ -248,7 +259,16 @@ def resume(
             except CheckpointError as e:
                 raise UserError(str(e)) from None
     with launch.connect(url) as cluster:
-        _execute(store, url, exp_id, name, protocol, launch, cluster)
+        _execute(store, url, exp_id, name, protocol, launch, cluster, deadline)
+
+
+def _deadline(no_new_jobs_after: str | None) -> float | None:
+    """`--no-new-jobs-after` as a `time.time()` deadline, counted from the command's start."""
+    import time
+
+    if no_new_jobs_after is None:
+        return None
+    return time.time() + parse_duration(no_new_jobs_after, "--no-new-jobs-after")
 
 
 def _named_experiment(store: Store, experiment: str | None) -> ExperimentRow:
@@ -293,7 +313,7 @@ def _experiment(store: Store, name: str, protocol: Protocol, force: bool) -> int
 
 
 def _execute(store: Store, url: str, exp_id: int, name: str, protocol: Protocol,
-             launch: Launch, cluster: RayCluster | None) -> None:
+             launch: Launch, cluster: RayCluster | None, deadline: float | None) -> None:
     from lrlbench.db import JobState
     from lrlbench.runner.executor import EXIT_CODES, outcome, run_local
 
@@ -310,10 +330,11 @@ def _execute(store: Store, url: str, exp_id: int, name: str, protocol: Protocol,
     if cluster is None:
         result = run_local(url, exp_id, protocol, checkpoints,
                             launch.workers_for(len(unfinished)), console,
-                            threads=launch.cpus_per_job, pinned=pinned)
+                            threads=launch.cpus_per_job, pinned=pinned, deadline=deadline)
     else:
         result = cluster.run(url, exp_id, protocol, checkpoints, [j.id for j in unfinished],
-                              console, cpus_per_job=launch.cpus_per_job, pinned=pinned)
+                              console, cpus_per_job=launch.cpus_per_job, pinned=pinned,
+                              deadline=deadline)
     if result == "store lost":
         # Leave without reading (that could create an empty file at its path) or closing its
         # connections: SQLite checkpoints on close, and an immutable -shm raises SIGBUS.
@@ -324,6 +345,9 @@ def _execute(store: Store, url: str, exp_id: int, name: str, protocol: Protocol,
         "" if url == db_url(DEFAULT_DB) else f" --db {store.display_url}")
     if result == "interrupted":
         console.print(f"[yellow]stopped; continue with:[/] {again}", highlight=False)
+    elif result == "drained":
+        console.print(f"[yellow]drained:[/] the running jobs finished and no new one started; "
+                      f"continue with: {again}", highlight=False)
     elif result == "incomplete":
         console.print(f"[red]incomplete:[/] jobs were left unfinished (a worker died); "
                       f"continue with: {again}", highlight=False)

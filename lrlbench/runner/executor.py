@@ -7,6 +7,7 @@ import multiprocessing as mp
 import os
 import signal
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from multiprocessing.process import BaseProcess
@@ -17,11 +18,12 @@ from sqlalchemy.exc import DBAPIError
 
 from lrlbench.db import Fingerprint, JobRow, JobState, Store, StoreLostError
 from lrlbench.runner.display import JobsDisplay
+from lrlbench.runner.drain import Drain
 from lrlbench.runner.experiment import Protocol
 from lrlbench.runner.worker import STORE_LOST_EXIT, worker_main
 
 EXIT_CODES = {"done": 0, "failed": 3, "incomplete": 4, "store lost": STORE_LOST_EXIT,
-              "interrupted": 130}
+              "drained": 6, "interrupted": 130}
 """`lrlbench run` and `resume` exit with the code of their `outcome` (2: refused before
 anything was written or started)."""
 
@@ -45,7 +47,7 @@ def thread_limits(threads: int) -> Iterator[None]:
 
 def run_local(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: Path,
               workers: int, console: Console, *, threads: int = 1, poll_s: float = 1.0,
-              pinned: Fingerprint | None = None) -> str:
+              pinned: Fingerprint | None = None, deadline: float | None = None) -> str:
     """Run every unfinished job of the experiment; returns its `outcome`.
 
     A SIGINT or SIGTERM sent to this process alone (as `timeout`, systemd and batch
@@ -53,15 +55,15 @@ def run_local(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: 
     workers, which checkpoint and put their jobs back to pending. A worker that dies is
     reported, and the others go on. A database that is no longer the `pinned` one (deleted,
     replaced) stops the workers: the outcome is 'store lost', as when workers could not use it.
+    Past `deadline` (a `time.time()` value), or after a SIGUSR1 to this process, the workers
+    claim no new job and the running ones finish: the outcome is 'drained' if jobs are left.
     """
     ctx = mp.get_context("spawn")
+    drain = Drain(deadline, ctx.Event())
     procs = [ctx.Process(target=worker_main, name=f"lrlbench-worker-{n}",
                          args=(url, experiment_id, protocol, str(checkpoint_dir), threads, 2.0,
-                               pinned))
+                               pinned, drain))
              for n in range(workers)]
-    with thread_limits(threads):
-        for p in procs:
-            p.start()
     stop = threading.Event()
 
     def forward(signum: int, _frame: object) -> None:
@@ -70,14 +72,26 @@ def run_local(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: 
         stop.set()
         _signal(procs, signum)
 
+    def request_drain(_signum: int, _frame: object) -> None:
+        if drain.requested is not None and not drain.requested.is_set():
+            console.print("[yellow]draining (SIGUSR1): running jobs finish, no new job "
+                          "starts…[/]")
+            drain.requested.set()
+
     previous = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
+    previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, request_drain)
     store = Store(url)
+    announce = DeadlineNotice(deadline, console)
     display = JobsDisplay(console, protocol)
     reported: set[int] = set()
     lost: str | None = None
     try:
+        with thread_limits(threads):
+            for p in procs:
+                p.start()
         with display:
             while lost is None and any(p.is_alive() for p in procs):
+                announce.check()
                 lost = _poll(store, experiment_id, pinned, display)
                 _report_dead(procs, reported, console)
                 stop.wait(poll_s)
@@ -91,7 +105,8 @@ def run_local(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: 
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         for p in procs:
-            p.join()
+            if p.pid is not None:
+                p.join()
     if lost is not None or any(p.exitcode == STORE_LOST_EXIT for p in procs):
         return "store lost"
     try:
@@ -100,7 +115,20 @@ def run_local(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: 
         console.print(f"[red]error: {store.display_url} cannot be read "
                       f"({str(e.orig).strip().splitlines()[0]})[/]", highlight=False)
         return "store lost"
-    return outcome(jobs, interrupted=stop.is_set())
+    return outcome(jobs, interrupted=stop.is_set(), drained=drain.due())
+
+
+class DeadlineNotice:
+    """One line on the console when `--no-new-jobs-after` comes due."""
+
+    def __init__(self, deadline: float | None, console: Console) -> None:
+        self.deadline, self.console, self.said = deadline, console, False
+
+    def check(self) -> None:
+        if self.deadline is not None and not self.said and time.time() >= self.deadline:
+            self.said = True
+            self.console.print("[yellow]--no-new-jobs-after is due: running jobs finish, no "
+                               "new job starts[/]")
 
 
 def _signal(procs: list[BaseProcess], signum: int) -> None:
@@ -124,15 +152,16 @@ def _poll(store: Store, experiment_id: int, pinned: Fingerprint | None,
     return None
 
 
-def outcome(jobs: list[JobRow], *, interrupted: bool) -> str:
-    """What a run came to: 'interrupted', 'incomplete' (jobs left unfinished: their workers
-    died), 'failed' (some job failed) or 'done' (every job of the grid finished); the
-    executors add 'store lost'. `EXIT_CODES` maps each to the command's exit code."""
+def outcome(jobs: list[JobRow], *, interrupted: bool, drained: bool = False) -> str:
+    """What a run came to: 'interrupted', 'drained' (jobs left unstarted: no new job was to
+    start), 'incomplete' (jobs left unfinished: their workers died), 'failed' (some job failed)
+    or 'done' (every job of the grid finished); the executors add 'store lost'. `EXIT_CODES`
+    maps each to the command's exit code."""
     states = {j.state for j in jobs}
     if interrupted:
         return "interrupted"
     if states & {JobState.PENDING, JobState.RUNNING}:
-        return "incomplete"
+        return "drained" if drained else "incomplete"
     return "failed" if JobState.FAILED in states else "done"
 
 

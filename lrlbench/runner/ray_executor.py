@@ -25,7 +25,8 @@ from rich.console import Console
 
 from lrlbench.db import Fingerprint, JobState, Store, StoreLostError
 from lrlbench.runner.display import JobsDisplay
-from lrlbench.runner.executor import outcome
+from lrlbench.runner.drain import Drain
+from lrlbench.runner.executor import DeadlineNotice, outcome
 from lrlbench.runner.experiment import Protocol
 from lrlbench.runner.worker import run_claimed, worker_name
 
@@ -38,9 +39,10 @@ class RayExecutorError(RuntimeError):
 
 def run_job_task(url: str, experiment_id: int, job_id: int, protocol: Protocol,
                  checkpoint_dir: str, threads: int, poll_s: float = 1.0,
-                 pinned: Fingerprint | None = None) -> str:
+                 pinned: Fingerprint | None = None, deadline: float | None = None) -> str:
     """Body of one Ray task: claim job `job_id` and run it; returns what became of it
-    ('store lost': the database was deleted, replaced or cannot be written)."""
+    ('store lost': the database was deleted, replaced or cannot be written; 'not started':
+    the task came to a CPU after `deadline`, a `time.time()` value, and left the job pending)."""
     import torch
 
     torch.set_num_threads(threads)
@@ -48,8 +50,11 @@ def run_job_task(url: str, experiment_id: int, job_id: int, protocol: Protocol,
     in_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, lambda *_: stop.set()) if in_main else None
     store = Store(url)
+    drain = Drain(deadline)
     try:
         while not stop.is_set():
+            if drain.due():
+                return "not started"
             if pinned is not None:
                 store.check_same(pinned)
             job = store.claim_job(experiment_id, worker_name(), protocol.lease_seconds,
@@ -120,14 +125,16 @@ class RayCluster:
 
     def run(self, url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: Path,
             job_ids: Sequence[int], console: Console, *, cpus_per_job: int = 1,
-            poll_s: float = 1.0, pinned: Fingerprint | None = None) -> str:
+            poll_s: float = 1.0, pinned: Fingerprint | None = None,
+            deadline: float | None = None) -> str:
         """Run the given unfinished jobs as Ray tasks; returns their `outcome` ('store lost'
-        when the database is no longer the `pinned` one, or a task could not use it)."""
+        when the database is no longer the `pinned` one, or a task could not use it; 'drained'
+        when tasks that reached a CPU after `deadline` left their jobs pending)."""
         ray = self.ray
         store = Store(url)
         task = ray.remote(run_job_task).options(num_cpus=cpus_per_job, max_retries=MAX_RETRIES)
         refs = {task.remote(url, experiment_id, job_id, protocol, str(checkpoint_dir.resolve()),
-                            cpus_per_job, 1.0, pinned): job_id for job_id in job_ids}
+                            cpus_per_job, 1.0, pinned, deadline): job_id for job_id in job_ids}
         pending = list(refs)
         # Ctrl-C sets a flag the loop checks, rather than a KeyboardInterrupt that could land
         # inside Ray's or the database's calls; a second Ctrl-C interrupts at once.
@@ -138,10 +145,12 @@ class RayCluster:
             signal.signal(signal.SIGINT, signal.default_int_handler)
 
         previous = signal.signal(signal.SIGINT, on_sigint)
+        announce = DeadlineNotice(deadline, console)
         lost = False
         try:
             with JobsDisplay(console, protocol) as display:
                 while pending and not interrupted.is_set() and not lost:
+                    announce.check()
                     done, pending = ray.wait(pending, num_returns=len(pending), timeout=poll_s)
                     for ref in done:
                         lost |= _settle(ray, ref, refs[ref], console) == "store lost"
@@ -168,7 +177,7 @@ class RayCluster:
             signal.signal(signal.SIGINT, previous)
         jobs = store.jobs(experiment_id)
         store.close()
-        return outcome(jobs, interrupted=interrupted.is_set())
+        return outcome(jobs, interrupted=interrupted.is_set(), drained=Drain(deadline).due())
 
 
 def _check_reachable(address: str) -> None:

@@ -35,6 +35,7 @@ from lrlbench.db import (
 )
 from lrlbench.envs import FlatEnv
 from lrlbench.runner import checkpoint
+from lrlbench.runner.drain import Drain
 from lrlbench.runner.drift import DriftRow
 from lrlbench.runner.engine import Interrupted, LifelongRun, task_envs
 from lrlbench.runner.experiment import Protocol
@@ -250,11 +251,12 @@ def run_claimed(store: Store, url: str, experiment_id: int, job: ClaimedJob, pro
 
 
 def worker_main(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: str,
-                threads: int = 1, poll_s: float = 2.0, pinned: Fingerprint | None = None
-                ) -> None:
-    """Process entry point: claim and run jobs until none is pending or running elsewhere.
-    A database that is lost or unusable (`StoreLostError`) ends the process with one line on
-    stderr and exit code `STORE_LOST_EXIT`."""
+                threads: int = 1, poll_s: float = 2.0, pinned: Fingerprint | None = None,
+                drain: Drain | None = None) -> None:
+    """Process entry point: claim and run jobs until none is pending or running elsewhere,
+    or until `drain` is due (the job it runs then finishes). A database that is lost or
+    unusable (`StoreLostError`) ends the process with one line on stderr and exit code
+    `STORE_LOST_EXIT`."""
     import torch
 
     torch.set_num_threads(threads)
@@ -262,7 +264,8 @@ def worker_main(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
-        _work(url, experiment_id, protocol, Path(checkpoint_dir), stop, poll_s, pinned)
+        _work(url, experiment_id, protocol, Path(checkpoint_dir), stop, poll_s, pinned,
+              drain or Drain())
     except (StoreError, DBAPIError) as e:
         reason = str(e.orig).strip().splitlines()[0] if isinstance(e, DBAPIError) else str(e)
         print(f"lrlbench worker {os.getpid()}: {reason}; stopping", file=sys.stderr)
@@ -270,10 +273,11 @@ def worker_main(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir
 
 
 def _work(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: Path,
-          stop: threading.Event, poll_s: float, pinned: Fingerprint | None) -> None:
+          stop: threading.Event, poll_s: float, pinned: Fingerprint | None, drain: Drain
+          ) -> None:
     store = Store(url)
     name = worker_name()
-    while not stop.is_set():
+    while not stop.is_set() and not drain.due():
         if pinned is not None:
             store.check_same(pinned)
         job = store.claim_job(experiment_id, name, protocol.lease_seconds)
