@@ -216,6 +216,23 @@ def rows(db: Path | str, sql: str) -> list[tuple]:
         engine.dispose()
 
 
+def execute(db: Path | str, *statements: str) -> None:
+    """Run statements on a database (a SQLite path or any URL) in one transaction, without
+    the Store: how a test alters stored rows behind lrlbench's back."""
+    if not (isinstance(db, str) and "://" in db):
+        with sqlite3.connect(db) as con:
+            for sql in statements:
+                con.execute(sql)
+        return
+    engine = create_engine(db, poolclass=NullPool)
+    try:
+        with engine.begin() as conn:
+            for sql in statements:
+                conn.execute(text(sql))
+    finally:
+        engine.dispose()
+
+
 def final_matrices(db: Path | str) -> dict[tuple, np.ndarray]:
     """p[i, j] of every job of the latest experiment, by (method, order, seed)."""
     store = Store(as_url(db))

@@ -6,11 +6,14 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import final_matrices, interrupted_run, lrlbench, mid_task_worker, rows
+from conftest import execute, final_matrices, interrupted_run, lrlbench, mid_task_worker, rows
+
+from lrlbench.runner.checkpoint import load
 
 SMOKE = ["--preset", "smoke", "--workers", "1"]
 
@@ -72,6 +75,62 @@ def test_sigkilled_worker_resumes_to_the_identical_p_matrix(tmp_path, db_url):
     query = ("select kind, trained_task_index, eval_task_index, global_step, mean_return "
              "from evaluations order by 1, 2, 3, 4")
     assert rows(db, query) == rows(reference, query)
+
+
+ROWS = {"evaluations": "select kind, trained_task_index, eval_task_index, global_step, "
+                       "mean_return, std_return, success_rate from evaluations "
+                       "order by 1, 2, 3, 4",
+        "train_log": "select global_step, task_index, metrics_json from train_log order by 1",
+        "policy_drift": "select task_index, kl, action_distance from policy_drift order by 1"}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("from_scratch", [False, True])
+def test_a_resume_keeps_no_row_an_earlier_attempt_stored_past_its_start(tmp_path, db_url,
+                                                                         from_scratch):
+    """A job resumed on another machine or MuJoCo build computes another continuation: what
+    the killed attempt stored past the checkpoint (from scratch: everything) must not survive
+    beside it. Rows altered in place stand for that other machine's numbers."""
+    # a checkpoint at step 320 of the first task, evaluations every 40 steps after it
+    args = ["--algo", "sac", "--preset", "smoke", "--steps-per-task", "640", "--workers", "1",
+            "--lease-seconds", "2", "--set", "runner.eval_every=40",
+            "--set", "runner.checkpoint_every=320"]
+    reference = tmp_path / "reference.sqlite"
+    assert lrlbench("run", *args, "--db", str(reference)).returncode == 0
+    proc = subprocess.Popen([sys.executable, "-m", "lrlbench", "run", *args, "--db", db_url],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=tmp_path)
+    deadline = time.time() + 180
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            found = rows(db_url, "select j.worker from jobs j join evaluations e on "
+                                 "e.job_id = j.id where j.checkpoint is not null and "
+                                 "e.global_step >= 400 and e.global_step < 640")
+        except Exception:  # the database or its tables do not exist yet
+            found = []
+        if found:
+            break
+        time.sleep(0.05)
+    assert found, "the job never got past its mid-task checkpoint"
+    os.kill(int(found[0][0].rsplit(":", 1)[1]), signal.SIGKILL)
+    proc.communicate(timeout=60)
+    (checkpoint,), = rows(db_url, "select checkpoint from jobs")
+    start = -1
+    if from_scratch:
+        Path(checkpoint).unlink()
+    else:
+        start = load(Path(checkpoint))["agent"]["env_steps"]
+    altered = rows(db_url, f"select count(*) from evaluations where global_step > {start}")
+    assert altered[0][0] > 0  # the killed attempt had stored rows past the checkpoint
+    execute(db_url, f"update evaluations set mean_return = mean_return + 1e6 "
+                    f"where global_step > {start}",
+            f"update train_log set metrics_json = '{{}}' where global_step > {start}")
+
+    resumed = lrlbench("resume", "--db", db_url, "--workers", "1", "--lease-seconds", "2",
+                       cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    for query in ROWS.values():
+        assert rows(db_url, query) == rows(reference, query)
 
 
 @pytest.mark.slow

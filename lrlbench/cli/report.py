@@ -127,8 +127,7 @@ def _check_options(mode: tuple[bool, str | None, bool, bool, bool, bool, bool],
                    forgetting_over: str,
                    ft_basis: str, against: str | None, fmt: str, out: Path | None) -> None:
     """One mode (--table, --fig, --learning, --forgetting, --comparisons, --calibrate,
-    --claims), and
-    every value valid for it, before any database is opened."""
+    --claims), and every value valid for it, before any database is opened."""
     from lrlbench.metrics import FORGETTING_OVER
     from lrlbench.report.figures import FIGURES
     from lrlbench.report.tables import FORMATS

@@ -8,8 +8,11 @@ that was only presumed dead (a "zombie") finds its writes refused and must stop.
 also writes an `attempts` row: who took it, from which checkpoint, and what computed it.
 
 Idempotence. Evaluation and train-log rows are inserted with "on conflict do nothing" against
-their natural keys, so a batch replayed after a crash (or by the attempt that resumes from a
-checkpoint) is stored once; the first copy of a row wins.
+their natural keys, so a batch replayed after a crash is stored once. An attempt that starts
+(from scratch, or from a checkpoint at global step G) first discards what earlier attempts
+wrote past its starting point (`discard_after`): a resume on another machine or MuJoCo build
+computes a different continuation, and keeping the first copy of each row would splice two
+runs into one job's record.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import ColumnElement, Insert, and_, func, insert, or_, select, update
+from sqlalchemy import ColumnElement, Insert, and_, delete, func, insert, or_, select, update
 from sqlalchemy.engine import Row
 
 from lrlbench.db.connection import Database, SQLNow
@@ -235,6 +238,24 @@ def retry_failed(db: Database, experiment_id: int) -> int:
         return conn.execute(update(Job).where(Job.experiment_id == experiment_id,
                                               Job.state == JobState.FAILED)
                             .values(state=JobState.PENDING, worker=None)).rowcount
+
+
+def discard_after(db: Database, job_id: int, attempt: int, global_step: int | None) -> bool:
+    """Delete the job's rows an attempt resuming at `global_step` will write again: evaluations
+    and train-log rows past that step (None, a start from scratch: all of them) and the policy
+    drift (written last). A checkpoint at step G holds everything stored up to G, so exactly
+    those rows stay. Fenced like every write; False (nothing deleted) if fenced out."""
+    with db.engine.begin() as conn:
+        if conn.execute(update(Job).where(_held(job_id, attempt)).values(
+                heartbeat_at=db.sql_now())).rowcount != 1:
+            return False
+        for table in (Evaluation, TrainLog):
+            where = [table.job_id == job_id]
+            if global_step is not None:
+                where.append(table.global_step > global_step)
+            conn.execute(delete(table).where(*where))
+        conn.execute(delete(PolicyDrift).where(PolicyDrift.job_id == job_id))
+    return True
 
 
 def write_evaluations(db: Database, job_id: int, attempt: int, rows: Sequence[EvalRow]) -> bool:

@@ -121,6 +121,12 @@ class DatabaseSink:
         if not ok:
             raise LeaseLost(f"job {self.job.id} was taken over by another worker")
 
+    def start(self, global_step: int | None) -> None:
+        """Before the run's first write: discard what earlier attempts stored past this
+        attempt's starting point (`global_step` of its checkpoint; None: from scratch), which
+        it computes again, perhaps on another machine."""
+        self._fenced(self.store.discard_after(self.job.id, self.job.attempt, global_step))
+
     def write_evaluations(self, rows: Sequence[EvalRow]) -> None:
         self._fenced(self.store.write_evaluations(self.job.id, self.job.attempt, rows))
 
@@ -169,10 +175,10 @@ def resume_state(job: ClaimedJob, identity: checkpoint.Identity) -> dict[str, An
     """The state to resume from: the job's last checkpoint, if it is whole and its own.
 
     A checkpoint of another job (a file copied between jobs, or another database sharing the
-    checkpoint folder) is refused with one line on stderr and the job restarts from scratch:
-    every row it writes again is the same (same seed) and replayed writes are idempotent, so
-    the stored results end up exactly those of this job. A damaged file fails the job, which
-    keeps what it has stored (`resume` names the file to delete)."""
+    checkpoint folder) is refused with one line on stderr and the job restarts from scratch,
+    its earlier rows discarded (`DatabaseSink.start`), so the stored results are this job's
+    own. A damaged file fails the job, which keeps what it has stored (`resume` names the file
+    to delete)."""
     if not job.checkpoint or not Path(job.checkpoint).exists():
         return None
     try:
@@ -201,6 +207,7 @@ def run_job(store: Store, url: str, job: ClaimedJob, protocol: Protocol, checkpo
     beat.start()
     sink = DatabaseSink(store, job, identity, checkpoint_path(checkpoint_dir, job), progress)
     try:
+        sink.start(state["agent"]["env_steps"] if state else None)
         run = LifelongRun(agent, tasks, protocol.schedule(), sink, stop_requested,
                           joint=agent.method.layout == "joint")
         started, steps_before = time.perf_counter(), agent.env_steps
