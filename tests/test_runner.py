@@ -131,6 +131,8 @@ def test_a_resume_keeps_no_row_an_earlier_attempt_stored_past_its_start(tmp_path
     assert resumed.returncode == 0, resumed.stderr
     for query in ROWS.values():
         assert rows(db_url, query) == rows(reference, query)
+    resumed_from = rows(db_url, "select checkpoint from attempts where attempt = 2")[0][0]
+    assert (resumed_from is None) == from_scratch  # the attempt records where it really began
 
 
 @pytest.mark.slow

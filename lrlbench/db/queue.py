@@ -10,7 +10,7 @@ also writes an `attempts` row: who took it, from which checkpoint, and what comp
 Idempotence. Evaluation and train-log rows are inserted with "on conflict do nothing" against
 their natural keys, so a batch replayed after a crash is stored once. An attempt that starts
 (from scratch, or from a checkpoint at global step G) first discards what earlier attempts
-wrote past its starting point (`discard_after`): a resume on another machine or MuJoCo build
+wrote past its starting point (`start_attempt`): a resume on another machine or MuJoCo build
 computes a different continuation, and keeping the first copy of each row would splice two
 runs into one job's record.
 """
@@ -240,15 +240,21 @@ def retry_failed(db: Database, experiment_id: int) -> int:
                             .values(state=JobState.PENDING, worker=None)).rowcount
 
 
-def discard_after(db: Database, job_id: int, attempt: int, global_step: int | None) -> bool:
-    """Delete the job's rows an attempt resuming at `global_step` will write again: evaluations
-    and train-log rows past that step (None, a start from scratch: all of them) and the policy
-    drift (written last). A checkpoint at step G holds everything stored up to G, so exactly
-    those rows stay. Fenced like every write; False (nothing deleted) if fenced out."""
+def start_attempt(db: Database, job_id: int, attempt: int, global_step: int | None) -> bool:
+    """Where this attempt really starts: from its checkpoint at `global_step`, or (None) from
+    scratch (a claimed checkpoint may be missing, as on a fresh machine, or foreign), which its
+    `attempts` row then says. Deletes the job's rows the attempt will write again: evaluations
+    and train-log rows past that step (from scratch: all) and the policy drift (written last).
+    A checkpoint at step G holds everything stored up to G, so exactly those rows stay. Fenced
+    like every write; False (nothing changed) if fenced out."""
     with db.engine.begin() as conn:
         if conn.execute(update(Job).where(_held(job_id, attempt)).values(
                 heartbeat_at=db.sql_now())).rowcount != 1:
             return False
+        if global_step is None:
+            conn.execute(update(Attempt).where(Attempt.job_id == job_id,
+                                               Attempt.attempt == attempt)
+                         .values(checkpoint=None))
         for table in (Evaluation, TrainLog):
             where = [table.job_id == job_id]
             if global_step is not None:

@@ -46,7 +46,7 @@ class Store(Database):
     finish_job = queue.finish_job
     release_job = queue.release_job
     retry_failed = queue.retry_failed
-    discard_after = queue.discard_after
+    start_attempt = queue.start_attempt
     write_evaluations = queue.write_evaluations
     write_train_log = queue.write_train_log
     write_drift = queue.write_drift

@@ -125,7 +125,7 @@ class DatabaseSink:
         """Before the run's first write: discard what earlier attempts stored past this
         attempt's starting point (`global_step` of its checkpoint; None: from scratch), which
         it computes again, perhaps on another machine."""
-        self._fenced(self.store.discard_after(self.job.id, self.job.attempt, global_step))
+        self._fenced(self.store.start_attempt(self.job.id, self.job.attempt, global_step))
 
     def write_evaluations(self, rows: Sequence[EvalRow]) -> None:
         self._fenced(self.store.write_evaluations(self.job.id, self.job.attempt, rows))
