@@ -174,6 +174,23 @@ def test_no_new_jobs_after_leaves_the_grid_pending_exit_6_and_resume_finishes(tm
     assert rows(db, "select state, attempt from jobs") == [("done", 1)] * 2
 
 
+def test_resume_algo_runs_only_that_methods_jobs(tmp_path):
+    db = tmp_path / "runs.sqlite"
+    registered = lrlbench("run", "--algo", "sac", "--algo", "random", *SMOKE, "--db", str(db),
+                          "--no-new-jobs-after", "0s")  # the grid stored, nothing run
+    assert registered.returncode == 6, registered.stdout + registered.stderr
+    unknown = lrlbench("resume", "--db", str(db), "--algo", "ewc")
+    assert unknown.returncode == 2
+    (line,) = unknown.stderr.strip().splitlines()
+    assert line.endswith("has no jobs of method 'ewc'; its methods: sac, random"), line
+    resumed = lrlbench("resume", "--db", str(db), "--algo", "random")
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr  # its jobs are all done
+    assert rows(db, "select method, state from jobs order by id") == [
+        ("sac", "pending"), ("random", "done")]
+    again = lrlbench("resume", "--db", str(db), "--algo", "random")
+    assert again.returncode == 0 and "every job of random here has finished" in again.stdout
+
+
 @pytest.mark.slow
 def test_sigusr1_lets_the_running_job_finish_and_starts_no_other(tmp_path):
     db = tmp_path / "runs.sqlite"

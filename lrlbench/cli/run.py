@@ -219,6 +219,9 @@ def resume(
         "--require-same-code", help="Refuse (exit 2, nothing written) when finished jobs were "
         "computed by another code revision or an uncommitted tree.")] = False,
     no_new_jobs_after: NoNewJobsAfterOption = None,
+    algo: Annotated[list[str] | None, typer.Option(
+        "--algo", help="Only the jobs of this method (repeatable; default: every job), e.g. "
+        "the short reference runs while long jobs run elsewhere.")] = None,
 ) -> None:
     """Continue every unfinished job of an experiment from its last checkpoint."""
     import dataclasses
@@ -246,6 +249,7 @@ def resume(
                         f"(suite file {suite_path} or lrlbench defaults); resume with --force "
                         "to continue with the new ones")
     _check_code(store, exp_id, name, require_same_code)
+    methods = _experiment_methods(store, exp_id, name, algo)
     jobs = store.jobs(exp_id)
     _check_resources(protocol, max((len(j.order) for j in jobs), default=1),
                      launch.workers_for(len(jobs)))
@@ -259,7 +263,20 @@ def resume(
             except CheckpointError as e:
                 raise UserError(str(e)) from None
     with launch.connect(url) as cluster:
-        _execute(store, url, exp_id, name, protocol, launch, cluster, deadline)
+        _execute(store, url, exp_id, name, protocol, launch, cluster, deadline, methods)
+
+
+def _experiment_methods(store: Store, exp_id: int, name: str, algo: list[str] | None
+                        ) -> list[str] | None:
+    """`resume --algo`, each a method with jobs in the experiment; None: every job."""
+    if not algo:
+        return None
+    present = list(dict.fromkeys(j.method for j in store.jobs(exp_id)))
+    for method in algo:
+        if method not in present:
+            raise UserError(f"experiment {name!r} has no jobs of method {method!r}; its "
+                            f"methods: {', '.join(present)}")
+    return list(dict.fromkeys(algo))
 
 
 def _deadline(no_new_jobs_after: str | None) -> float | None:
@@ -313,14 +330,16 @@ def _experiment(store: Store, name: str, protocol: Protocol, force: bool) -> int
 
 
 def _execute(store: Store, url: str, exp_id: int, name: str, protocol: Protocol,
-             launch: Launch, cluster: RayCluster | None, deadline: float | None) -> None:
+             launch: Launch, cluster: RayCluster | None, deadline: float | None,
+             methods: list[str] | None = None) -> None:
     from lrlbench.db import JobState
     from lrlbench.runner.executor import EXIT_CODES, outcome, run_local
 
-    jobs = store.jobs(exp_id)
+    jobs = [j for j in store.jobs(exp_id) if methods is None or j.method in methods]
     unfinished = [j for j in jobs if j.state in (JobState.PENDING, JobState.RUNNING)]
     if not unfinished:
-        console.print("nothing to do: every job of this experiment has finished")
+        which = "this experiment" if methods is None else f"{', '.join(methods)} here"
+        console.print(f"nothing to do: every job of {which} has finished")
         _summary(store, exp_id)
         raise typer.Exit(EXIT_CODES[outcome(jobs, interrupted=False)])  # 3 if some failed
 
@@ -330,11 +349,12 @@ def _execute(store: Store, url: str, exp_id: int, name: str, protocol: Protocol,
     if cluster is None:
         result = run_local(url, exp_id, protocol, checkpoints,
                             launch.workers_for(len(unfinished)), console,
-                            threads=launch.cpus_per_job, pinned=pinned, deadline=deadline)
+                            threads=launch.cpus_per_job, pinned=pinned, deadline=deadline,
+                            methods=methods)
     else:
         result = cluster.run(url, exp_id, protocol, checkpoints, [j.id for j in unfinished],
                               console, cpus_per_job=launch.cpus_per_job, pinned=pinned,
-                              deadline=deadline)
+                              deadline=deadline, methods=methods)
     if result == "store lost":
         # Leave without reading (that could create an empty file at its path) or closing its
         # connections: SQLite checkpoints on close, and an immutable -shm raises SIGBUS.
@@ -342,7 +362,8 @@ def _execute(store: Store, url: str, exp_id: int, name: str, protocol: Protocol,
         os._exit(EXIT_CODES[result])
     _summary(store, exp_id)
     again = f"lrlbench resume --experiment {name}" + (
-        "" if url == db_url(DEFAULT_DB) else f" --db {store.display_url}")
+        "" if url == db_url(DEFAULT_DB) else f" --db {store.display_url}") + "".join(
+        f" --algo {m}" for m in methods or ())
     if result == "interrupted":
         console.print(f"[yellow]stopped; continue with:[/] {again}", highlight=False)
     elif result == "drained":

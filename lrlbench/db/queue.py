@@ -138,10 +138,10 @@ def add_jobs(db: Database, experiment_id: int, specs: Sequence[JobSpec]) -> int:
 
 def claim_job(db: Database, experiment_id: int, worker: str, lease_seconds: float, *,
               job_id: int | None = None, device: str | None = None,
-              precision: str | None = None, provenance: AttemptProvenance | None = None
-              ) -> ClaimedJob | None:
-    """Take the first job (by id; or job `job_id` only) that is pending or whose lease
-    expired, in one statement, and record the attempt in the same transaction.
+              precision: str | None = None, provenance: AttemptProvenance | None = None,
+              methods: Sequence[str] | None = None) -> ClaimedJob | None:
+    """Take the first job (by id; or job `job_id` only; or of `methods` only) that is pending
+    or whose lease expired, in one statement, and record the attempt in the same transaction.
 
     The subquery picks a candidate, and the outer WHERE re-checks it, so two workers can never
     both take a job: SQLite serialises writers (BEGIN IMMEDIATE); PostgreSQL locks the row and
@@ -156,6 +156,8 @@ def claim_job(db: Database, experiment_id: int, worker: str, lease_seconds: floa
                          and_(Job.state == JobState.RUNNING, Job.lease_expires_at < now)))
     if job_id is not None:
         claimable = and_(claimable, Job.id == job_id)
+    if methods is not None:
+        claimable = and_(claimable, Job.method.in_(methods))
     candidate = (select(Job.id).where(claimable).order_by(Job.id).limit(1)
                  .with_for_update(skip_locked=True).scalar_subquery())
     stmt = (update(Job).where(Job.id == candidate, claimable)

@@ -8,7 +8,7 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from multiprocessing.process import BaseProcess
 from pathlib import Path
@@ -47,8 +47,10 @@ def thread_limits(threads: int) -> Iterator[None]:
 
 def run_local(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: Path,
               workers: int, console: Console, *, threads: int = 1, poll_s: float = 1.0,
-              pinned: Fingerprint | None = None, deadline: float | None = None) -> str:
-    """Run every unfinished job of the experiment; returns its `outcome`.
+              pinned: Fingerprint | None = None, deadline: float | None = None,
+              methods: Sequence[str] | None = None) -> str:
+    """Run every unfinished job of the experiment (of `methods` only, if given); returns its
+    `outcome`, of those jobs.
 
     A SIGINT or SIGTERM sent to this process alone (as `timeout`, systemd and batch
     schedulers send it, not a terminal's Ctrl-C to the whole group) is passed on to the
@@ -62,7 +64,7 @@ def run_local(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: 
     drain = Drain(deadline, ctx.Event())
     procs = [ctx.Process(target=worker_main, name=f"lrlbench-worker-{n}",
                          args=(url, experiment_id, protocol, str(checkpoint_dir), threads, 2.0,
-                               pinned, drain))
+                               pinned, drain, methods))
              for n in range(workers)]
     stop = threading.Event()
 
@@ -110,7 +112,7 @@ def run_local(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: 
     if lost is not None or any(p.exitcode == STORE_LOST_EXIT for p in procs):
         return "store lost"
     try:
-        jobs = store.jobs(experiment_id)
+        jobs = [j for j in store.jobs(experiment_id) if methods is None or j.method in methods]
     except DBAPIError as e:
         console.print(f"[red]error: {store.display_url} cannot be read "
                       f"({str(e.orig).strip().splitlines()[0]})[/]", highlight=False)

@@ -126,10 +126,11 @@ class RayCluster:
     def run(self, url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: Path,
             job_ids: Sequence[int], console: Console, *, cpus_per_job: int = 1,
             poll_s: float = 1.0, pinned: Fingerprint | None = None,
-            deadline: float | None = None) -> str:
+            deadline: float | None = None, methods: Sequence[str] | None = None) -> str:
         """Run the given unfinished jobs as Ray tasks; returns their `outcome` ('store lost'
         when the database is no longer the `pinned` one, or a task could not use it; 'drained'
-        when tasks that reached a CPU after `deadline` left their jobs pending)."""
+        when tasks that reached a CPU after `deadline` left their jobs pending); `methods`:
+        the outcome is of those methods' jobs only (the caller gave only theirs)."""
         ray = self.ray
         store = Store(url)
         task = ray.remote(run_job_task).options(num_cpus=cpus_per_job, max_retries=MAX_RETRIES)
@@ -175,7 +176,7 @@ class RayCluster:
                     _settle(ray, ref, refs[ref], console)
         finally:
             signal.signal(signal.SIGINT, previous)
-        jobs = store.jobs(experiment_id)
+        jobs = [j for j in store.jobs(experiment_id) if methods is None or j.method in methods]
         store.close()
         return outcome(jobs, interrupted=interrupted.is_set(), drained=Drain(deadline).due())
 

@@ -259,9 +259,10 @@ def run_claimed(store: Store, url: str, experiment_id: int, job: ClaimedJob, pro
 
 def worker_main(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: str,
                 threads: int = 1, poll_s: float = 2.0, pinned: Fingerprint | None = None,
-                drain: Drain | None = None) -> None:
-    """Process entry point: claim and run jobs until none is pending or running elsewhere,
-    or until `drain` is due (the job it runs then finishes). A database that is lost or
+                drain: Drain | None = None, methods: Sequence[str] | None = None) -> None:
+    """Process entry point: claim and run jobs (of `methods` only, if given) until none is
+    pending or running elsewhere, or until `drain` is due (the job it runs then finishes).
+    A database that is lost or
     unusable (`StoreLostError`) ends the process with one line on stderr and exit code
     `STORE_LOST_EXIT`."""
     import torch
@@ -272,7 +273,7 @@ def worker_main(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
         _work(url, experiment_id, protocol, Path(checkpoint_dir), stop, poll_s, pinned,
-              drain or Drain())
+              drain or Drain(), methods)
     except (StoreError, DBAPIError) as e:
         reason = str(e.orig).strip().splitlines()[0] if isinstance(e, DBAPIError) else str(e)
         print(f"lrlbench worker {os.getpid()}: {reason}; stopping", file=sys.stderr)
@@ -280,16 +281,17 @@ def worker_main(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir
 
 
 def _work(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: Path,
-          stop: threading.Event, poll_s: float, pinned: Fingerprint | None, drain: Drain
-          ) -> None:
+          stop: threading.Event, poll_s: float, pinned: Fingerprint | None, drain: Drain,
+          methods: Sequence[str] | None) -> None:
     store = Store(url)
     name = worker_name()
     while not stop.is_set() and not drain.due():
         if pinned is not None:
             store.check_same(pinned)
-        job = store.claim_job(experiment_id, name, protocol.lease_seconds)
+        job = store.claim_job(experiment_id, name, protocol.lease_seconds, methods=methods)
         if job is None:
-            states = {j.state for j in store.jobs(experiment_id)}
+            states = {j.state for j in store.jobs(experiment_id)
+                      if methods is None or j.method in methods}
             if states & {JobState.PENDING, JobState.RUNNING}:  # a lease may still expire
                 stop.wait(poll_s)
                 continue
