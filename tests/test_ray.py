@@ -136,3 +136,15 @@ def test_ray_tasks_start_no_job_after_the_deadline(tmp_path: Path, ray_address: 
     resumed = lrlbench("resume", "--db", str(db), *ray_args)
     assert resumed.returncode == 0, resumed.stderr
     assert rows(db, "select state, attempt from jobs") == [("done", 1)] * 2
+
+
+def test_ray_resume_algo_runs_only_that_methods_jobs(tmp_path: Path, ray_address: str) -> None:
+    db = tmp_path / "runs.sqlite"
+    registered = lrlbench("run", "--algo", "sac", "--algo", "random", *SMOKE, "--db", str(db),
+                          "--no-new-jobs-after", "0s")  # the grid stored, nothing run
+    assert registered.returncode == 6, registered.stdout + registered.stderr
+    resumed = lrlbench("resume", "--db", str(db), "--executor", "ray", "--ray-address",
+                       ray_address, "--algo", "random")
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert rows(db, "select method, state from jobs order by id") == [
+        ("sac", "pending"), ("random", "done")]
