@@ -76,18 +76,17 @@ def check_shared_db(url: str) -> str:
     return url
 
 
-DURATION = re.compile(r"(?:\d+(?:\.\d+)?[dhms])+")
+DURATION_PART = r"(\d+(?:\.\d+)?)([dhms])"
 SECONDS_PER_UNIT = {"d": 86400.0, "h": 3600.0, "m": 60.0, "s": 1.0}
 
 
 def parse_duration(text: str, option: str) -> float:
     """A duration such as 90m, 2h30m, 1.5h or 45s, in seconds; units are required (a bare
     number could be minutes or seconds)."""
-    if not DURATION.fullmatch(text.strip()):
+    if not re.fullmatch(f"(?:{DURATION_PART})+", text.strip()):
         raise UserError(f"{option} {text!r}: give a duration with units, e.g. 90m, 2h30m, 1.5h "
                         "or 45s")
-    return sum(float(n) * SECONDS_PER_UNIT[u]
-               for n, u in re.findall(r"(\d+(?:\.\d+)?)([dhms])", text))
+    return sum(float(n) * SECONDS_PER_UNIT[u] for n, u in re.findall(DURATION_PART, text))
 
 
 def cores() -> int:

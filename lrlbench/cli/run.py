@@ -335,7 +335,7 @@ def _execute(store: Store, url: str, exp_id: int, name: str, protocol: Protocol,
     from lrlbench.db import JobState
     from lrlbench.runner.executor import EXIT_CODES, outcome, run_local
 
-    jobs = [j for j in store.jobs(exp_id) if methods is None or j.method in methods]
+    jobs = store.jobs(exp_id, methods)
     unfinished = [j for j in jobs if j.state in (JobState.PENDING, JobState.RUNNING)]
     if not unfinished:
         which = "this experiment" if methods is None else f"{', '.join(methods)} here"

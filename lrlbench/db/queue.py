@@ -302,10 +302,14 @@ def write_train_log(db: Database, job_id: int, attempt: int, rows: Sequence[Trai
                           values, db.sql_now())
 
 
-def jobs(db: Database, experiment_id: int) -> list[JobRow]:
+def jobs(db: Database, experiment_id: int, methods: Sequence[str] | None = None
+         ) -> list[JobRow]:
+    """The experiment's jobs by id (of `methods` only, if given)."""
+    where = [Job.experiment_id == experiment_id]
+    if methods is not None:
+        where.append(Job.method.in_(methods))
     with db.reader.begin() as conn:
-        rows = conn.execute(select(*Job.__table__.c).where(Job.experiment_id == experiment_id)
-                            .order_by(Job.id)).all()
+        rows = conn.execute(select(*Job.__table__.c).where(*where).order_by(Job.id)).all()
     return [_job_row(r) for r in rows]
 
 

@@ -12,6 +12,8 @@ import time
 from dataclasses import dataclass
 from multiprocessing.synchronize import Event
 
+from rich.console import Console
+
 
 @dataclass(frozen=True)
 class Drain:
@@ -26,3 +28,16 @@ class Drain:
         if self.requested is not None and self.requested.is_set():
             return True
         return self.deadline is not None and time.time() >= self.deadline
+
+
+class DeadlineNotice:
+    """The driver's one line on the console when `--no-new-jobs-after` comes due."""
+
+    def __init__(self, deadline: float | None, console: Console) -> None:
+        self.deadline, self.console, self.said = deadline, console, False
+
+    def check(self) -> None:
+        if self.deadline is not None and not self.said and time.time() >= self.deadline:
+            self.said = True
+            self.console.print("[yellow]--no-new-jobs-after is due: running jobs finish, no "
+                               "new job starts[/]")

@@ -7,7 +7,6 @@ import multiprocessing as mp
 import os
 import signal
 import threading
-import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from multiprocessing.process import BaseProcess
@@ -18,7 +17,7 @@ from sqlalchemy.exc import DBAPIError
 
 from lrlbench.db import Fingerprint, JobRow, JobState, Store, StoreLostError
 from lrlbench.runner.display import JobsDisplay
-from lrlbench.runner.drain import Drain
+from lrlbench.runner.drain import DeadlineNotice, Drain
 from lrlbench.runner.experiment import Protocol
 from lrlbench.runner.worker import STORE_LOST_EXIT, worker_main
 
@@ -61,7 +60,8 @@ def run_local(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: 
     claim no new job and the running ones finish: the outcome is 'drained' if jobs are left.
     """
     ctx = mp.get_context("spawn")
-    drain = Drain(deadline, ctx.Event())
+    requested = ctx.Event()  # set on SIGUSR1; the workers see it
+    drain = Drain(deadline, requested)
     procs = [ctx.Process(target=worker_main, name=f"lrlbench-worker-{n}",
                          args=(url, experiment_id, protocol, str(checkpoint_dir), threads, 2.0,
                                pinned, drain, methods))
@@ -75,10 +75,10 @@ def run_local(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: 
         _signal(procs, signum)
 
     def request_drain(_signum: int, _frame: object) -> None:
-        if drain.requested is not None and not drain.requested.is_set():
+        if not requested.is_set():
             console.print("[yellow]draining (SIGUSR1): running jobs finish, no new job "
                           "starts…[/]")
-            drain.requested.set()
+            requested.set()
 
     previous = {sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
     previous[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, request_drain)
@@ -112,25 +112,12 @@ def run_local(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: 
     if lost is not None or any(p.exitcode == STORE_LOST_EXIT for p in procs):
         return "store lost"
     try:
-        jobs = [j for j in store.jobs(experiment_id) if methods is None or j.method in methods]
+        jobs = store.jobs(experiment_id, methods)
     except DBAPIError as e:
         console.print(f"[red]error: {store.display_url} cannot be read "
                       f"({str(e.orig).strip().splitlines()[0]})[/]", highlight=False)
         return "store lost"
     return outcome(jobs, interrupted=stop.is_set(), drained=drain.due())
-
-
-class DeadlineNotice:
-    """One line on the console when `--no-new-jobs-after` comes due."""
-
-    def __init__(self, deadline: float | None, console: Console) -> None:
-        self.deadline, self.console, self.said = deadline, console, False
-
-    def check(self) -> None:
-        if self.deadline is not None and not self.said and time.time() >= self.deadline:
-            self.said = True
-            self.console.print("[yellow]--no-new-jobs-after is due: running jobs finish, no "
-                               "new job starts[/]")
 
 
 def _signal(procs: list[BaseProcess], signum: int) -> None:

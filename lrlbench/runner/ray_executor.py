@@ -25,8 +25,8 @@ from rich.console import Console
 
 from lrlbench.db import Fingerprint, JobState, Store, StoreLostError
 from lrlbench.runner.display import JobsDisplay
-from lrlbench.runner.drain import Drain
-from lrlbench.runner.executor import DeadlineNotice, outcome
+from lrlbench.runner.drain import DeadlineNotice, Drain
+from lrlbench.runner.executor import outcome
 from lrlbench.runner.experiment import Protocol
 from lrlbench.runner.worker import run_claimed, worker_name
 
@@ -176,7 +176,7 @@ class RayCluster:
                     _settle(ray, ref, refs[ref], console)
         finally:
             signal.signal(signal.SIGINT, previous)
-        jobs = [j for j in store.jobs(experiment_id) if methods is None or j.method in methods]
+        jobs = store.jobs(experiment_id, methods)
         store.close()
         return outcome(jobs, interrupted=interrupted.is_set(), drained=Drain(deadline).due())
 

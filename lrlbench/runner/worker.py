@@ -262,9 +262,8 @@ def worker_main(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir
                 drain: Drain | None = None, methods: Sequence[str] | None = None) -> None:
     """Process entry point: claim and run jobs (of `methods` only, if given) until none is
     pending or running elsewhere, or until `drain` is due (the job it runs then finishes).
-    A database that is lost or
-    unusable (`StoreLostError`) ends the process with one line on stderr and exit code
-    `STORE_LOST_EXIT`."""
+    A database that is lost or unusable (`StoreLostError`) ends the process with one line on
+    stderr and exit code `STORE_LOST_EXIT`."""
     import torch
 
     torch.set_num_threads(threads)
@@ -290,8 +289,7 @@ def _work(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: Path
             store.check_same(pinned)
         job = store.claim_job(experiment_id, name, protocol.lease_seconds, methods=methods)
         if job is None:
-            states = {j.state for j in store.jobs(experiment_id)
-                      if methods is None or j.method in methods}
+            states = {j.state for j in store.jobs(experiment_id, methods)}
             if states & {JobState.PENDING, JobState.RUNNING}:  # a lease may still expire
                 stop.wait(poll_s)
                 continue
