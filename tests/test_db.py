@@ -16,6 +16,7 @@ import traceback
 from collections.abc import Callable, Iterator
 from dataclasses import replace
 from datetime import UTC, datetime, timedelta
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +46,7 @@ from lrlbench.db import (
     results,
 )
 from lrlbench.db.models import Base
+from lrlbench.db.provenance import mixture_note
 
 PROV = Provenance("0" * 40, False, {"lrlbench": "test"}, "testhost")
 ORDER = ("T0", "T1", "T2")
@@ -556,6 +558,7 @@ def test_every_attempt_records_what_computed_it(store: Store) -> None:
     assert mine.provenance == replace(here, device="cuda", precision="bf16")  # from the config
     assert mine.provenance.lrlbench_version == lrlbench.__version__ and mine.provenance.cpu
     assert mine.provenance.torch_version and mine.provenance.numpy_version
+    assert mine.provenance.dm_control_version == metadata.version("dm-control")
     assert store.attempts(resolved.id)[0].provenance.device == "cuda:1"
     other = store.attempts(faked.id)[0].provenance
     assert (other.revision, other.host, other.device) == ("a" * 8, "elsewhere", "cpu")
@@ -602,10 +605,10 @@ def test_schema_2_upgrades_with_its_provenance_unknown_not_today(db_url: str) ->
     assert [row[:-1] for row in new["jobs"]] == old["jobs"]
     assert {row[-1] for row in new["jobs"]} == {None}
     ((*kept, lrlbench_version, sha, dirty, torch, mujoco, numpy, host, cpu, device,
-      precision, wall_s, env_steps, peak_rss),) = new["attempts"]
+      precision, wall_s, env_steps, peak_rss, dm_control),) = new["attempts"]
     assert tuple(kept) == old["attempts"][0]
     assert (lrlbench_version, sha, dirty, torch, mujoco, numpy, host, cpu, device,
-            precision, wall_s, env_steps, peak_rss) == (None,) * 13
+            precision, wall_s, env_steps, peak_rss, dm_control) == (None,) * 14
     done, never = store.result_jobs(1)
     assert done.provenance is not None and not done.provenance.known
     assert done.provenance.revision == "unknown" and never.provenance is None
@@ -618,6 +621,39 @@ def test_schema_2_upgrades_with_its_provenance_unknown_not_today(db_url: str) ->
     assert status.returncode == 0, status.stderr
     lines = [line.split("│") for line in status.stdout.splitlines() if "forward" in line]
     assert [cells[6].strip() for cells in lines] == ["unknown", "-"]
+    store.close()
+
+
+def test_schema_4_upgrades_with_dm_control_unknown_and_new_attempts_record_it(
+        db_url: str) -> None:
+    """Schema 5 adds the dm-control version: attempts stored before it keep every value and
+    read as an unknown dm-control (a mixture with the attempts after it), never today's."""
+    schema_2_database(db_url)
+    engine = create_engine(db_url)
+    with engine.begin() as conn:
+        migrate.upgrade(conn, "0004")
+        conn.execute(text("UPDATE attempts SET lrlbench_version = '0.1.0', git_sha = :sha, "
+                          "dirty = false, torch_version = '2.13.0', mujoco_version = '4.0.1', "
+                          "numpy_version = '2.4.6', host = 'old-host', cpu = 'cpu', "
+                          "device = 'cpu', precision = 'fp32'"), {"sha": "a" * 40})
+    engine.dispose()
+    old = dump(db_url)["attempts"]
+    store = Store(db_url)
+    assert store.upgrade() == (4, SCHEMA_VERSION)
+    assert [row[:-1] for row in dump(db_url)["attempts"]] == old
+    (done,) = [j for j in store.result_jobs(1) if j.provenance is not None]
+    assert done.provenance.dm_control_version is None
+    assert "dm-control -" in done.provenance.libraries
+    job = store.claim_job(1, "w", LEASE)
+    assert job is not None
+    (now,) = store.attempts(job.id)
+    assert now.provenance.dm_control_version == metadata.version("dm-control")
+    assert f"dm-control {metadata.version('dm-control')}" in now.provenance.libraries
+    same_but_dm_control = replace(done.provenance, dm_control_version="1.0.52")
+    old_libs = "torch 2.13.0, mujoco 4.0.1, dm-control {}, numpy 2.4.6"
+    assert mixture_note([done.provenance, same_but_dm_control]) == (
+        f"jobs computed by 2 library versions: {old_libs.format('-')} (1 job), "
+        f"{old_libs.format('1.0.52')} (1 job)")
     store.close()
 
 

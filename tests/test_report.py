@@ -424,8 +424,10 @@ def test_cli_errors(url: str, tmp_path: Path, args: list[str], message: str) -> 
 
 def made_by(sha: str, **changes: object) -> AttemptProvenance:
     """A faked attempt provenance: another revision (or machine, device, ...)."""
-    return replace(AttemptProvenance("0.2.0", sha * 40, False, "2.5.0", "3.2.0", "2.1.0",
-                                     "host-a", "CPU X", "cpu", "fp32"), **changes)
+    return replace(AttemptProvenance(
+        lrlbench_version="0.2.0", git_sha=sha * 40, dirty=False, torch_version="2.5.0",
+        mujoco_version="3.2.0", numpy_version="2.1.0", dm_control_version="1.0.20",
+        host="host-a", cpu="CPU X", device="cpu", precision="fp32"), **changes)
 
 
 @pytest.fixture(scope="module")

@@ -26,7 +26,7 @@ from sqlalchemy import (
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 # Bump with every migration in lrlbench/db/migrations/versions (revision "000N" is schema N).
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 
 # The natural keys; the stores' on-conflict clauses name the same columns.
 JOB_KEY = ("experiment_id", "method", "order_id", "seed")
@@ -163,7 +163,7 @@ class TrainLog(Base):
 class Attempt(Base):
     """One claim of a job (schema 2): who ran which attempt and when, so a job that moved
     between workers or cluster nodes (a crash, a Ray retry, a resume) shows its history, and
-    (schema 3) which code, libraries, machine, device and precision it ran with."""
+    (schema 3, 5) which code, libraries, machine, device and precision it ran with."""
 
     __tablename__ = "attempts"
     __table_args__ = (UniqueConstraint(*ATTEMPT_KEY, name="uq_attempts_key"),)
@@ -189,6 +189,8 @@ class Attempt(Base):
     wall_s: Mapped[float | None] = mapped_column(Float)
     env_steps: Mapped[int | None]  # environment steps this attempt took
     peak_rss_bytes: Mapped[int | None] = mapped_column(BigInteger)
+    # Schema 5: dm-control builds the tasks' MJCF, so it shapes the physics too (NULL: unknown).
+    dm_control_version: Mapped[str | None] = mapped_column(String(64))
 
 
 class PolicyDrift(Base):

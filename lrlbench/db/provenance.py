@@ -45,10 +45,11 @@ class Provenance:
         return cls(sha, dirty, versions, socket.gethostname())
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class AttemptProvenance:
     """What computed one attempt of a job. Every field None: recorded before schema 3
-    ("unknown"); `git_sha` alone None: lrlbench was not imported from a git checkout."""
+    ("unknown"); `dm_control_version` alone None: before schema 5; `git_sha` alone None:
+    lrlbench was not imported from a git checkout."""
 
     lrlbench_version: str | None = None
     git_sha: str | None = None
@@ -56,6 +57,7 @@ class AttemptProvenance:
     torch_version: str | None = None
     mujoco_version: str | None = None
     numpy_version: str | None = None
+    dm_control_version: str | None = None  # schema 5
     host: str | None = None
     cpu: str | None = None
     device: str | None = None
@@ -86,7 +88,7 @@ class AttemptProvenance:
         if not self.known:
             return UNKNOWN
         return (f"torch {self.torch_version or '-'}, mujoco {self.mujoco_version or '-'}, "
-                f"numpy {self.numpy_version or '-'}")
+                f"dm-control {self.dm_control_version or '-'}, numpy {self.numpy_version or '-'}")
 
 
 # What a report compares across the jobs it aggregates; each facet counted in jobs.
@@ -131,9 +133,11 @@ def _version(package: str) -> str | None:
 @functools.cache
 def _this_process() -> AttemptProvenance:
     sha, dirty = _git_state()
-    return AttemptProvenance(lrlbench.__version__, sha, dirty, _version("torch"),
-                             _version("mujoco"), _version("numpy"), socket.gethostname(),
-                             cpu_model())
+    return AttemptProvenance(
+        lrlbench_version=lrlbench.__version__, git_sha=sha, dirty=dirty,
+        torch_version=_version("torch"), mujoco_version=_version("mujoco"),
+        numpy_version=_version("numpy"), dm_control_version=_version("dm-control"),
+        host=socket.gethostname(), cpu=cpu_model())
 
 
 def cpu_model() -> str:

@@ -121,6 +121,11 @@ class AttemptRow:
 PROVENANCE_COLUMNS = tuple(AttemptProvenance.__dataclass_fields__)
 
 
+def provenance_of(values: Sequence[Any]) -> AttemptProvenance:
+    """An attempt's provenance from its `PROVENANCE_COLUMNS`, selected in that order."""
+    return AttemptProvenance(**dict(zip(PROVENANCE_COLUMNS, values, strict=True)))
+
+
 def add_jobs(db: Database, experiment_id: int, specs: Sequence[JobSpec]) -> int:
     """Add the jobs not there yet (existing ones, whatever their state, are untouched);
     returns how many were added."""
@@ -328,7 +333,7 @@ def attempts(db: Database, job_id: int) -> list[AttemptRow]:
         rows = conn.execute(select(Attempt.attempt, Attempt.worker, Attempt.claimed_at,
                                    Attempt.checkpoint, *columns).where(Attempt.job_id == job_id)
                             .order_by(Attempt.attempt)).all()
-    return [AttemptRow(*r[:4], AttemptProvenance(*r[4:])) for r in rows]
+    return [AttemptRow(*r[:4], provenance_of(r[4:])) for r in rows]
 
 
 def _held(job_id: int, attempt: int) -> ColumnElement[bool]:

@@ -35,7 +35,7 @@ from lrlbench.db.models import (
     TrainLog,
 )
 from lrlbench.db.provenance import AttemptProvenance
-from lrlbench.db.queue import PROVENANCE_COLUMNS, EvalRow, TrainRow
+from lrlbench.db.queue import PROVENANCE_COLUMNS, EvalRow, TrainRow, provenance_of
 
 
 @dataclass(frozen=True)
@@ -222,7 +222,7 @@ def _jobs(conn: Connection, experiment_id: int) -> list[ResultJob]:
         cost = JobCost(c.wall_s if c else None, c.env_steps if c else None,
                        c.peak_rss if c else None, r.method_bytes)
         jobs.append(ResultJob(r.id, r.method, r.order_id, tuple(json.loads(r.order_json)),
-                              r.seed, r.state, AttemptProvenance(*r[8:]) if r.attempt else None,
+                              r.seed, r.state, provenance_of(r[8:]) if r.attempt else None,
                               cost, tuple(drift.get(r.id, ()))))
     return jobs
 

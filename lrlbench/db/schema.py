@@ -152,9 +152,10 @@ def _check_recorded(db: Database, found: int) -> None:
         columns = ({c["name"] for c in inspect(conn).get_columns("attempts")}
                    if "attempts" in tables else set())
     # Each migration's mark on the tables: 2 adds `attempts`, 3 its provenance columns,
-    # 4 the `policy_drift` table.
-    actual = (1 if "attempts" not in tables else 4 if "policy_drift" in tables
-              else 3 if "lrlbench_version" in columns else 2)
+    # 4 the `policy_drift` table, 5 the attempts' dm-control version.
+    actual = (1 if "attempts" not in tables else 5 if "dm_control_version" in columns
+              else 4 if "policy_drift" in tables else 3 if "lrlbench_version" in columns
+              else 2)
     by_alembic = int(revision) if revision and revision.isdigit() else 1
     if found != actual or by_alembic != actual:
         raise DatabaseError(f"{db.display_url}: meta.schema_version says {found} but its tables "
