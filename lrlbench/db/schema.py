@@ -151,11 +151,12 @@ def _check_recorded(db: Database, found: int) -> None:
         tables = set(inspect(conn).get_table_names())
         columns = ({c["name"] for c in inspect(conn).get_columns("attempts")}
                    if "attempts" in tables else set())
-    # Each migration's mark on the tables: 2 adds `attempts`, 3 its provenance columns,
-    # 4 the `policy_drift` table, 5 the attempts' dm-control version.
-    actual = (1 if "attempts" not in tables else 5 if "dm_control_version" in columns
-              else 4 if "policy_drift" in tables else 3 if "lrlbench_version" in columns
-              else 2)
+    # Each migration's mark on the tables, newest first; none of them: schema 1.
+    marks = ((5, "dm_control_version" in columns),  # the attempts' dm-control version
+             (4, "policy_drift" in tables),
+             (3, "lrlbench_version" in columns),    # the attempts' provenance
+             (2, "attempts" in tables))
+    actual = next((version for version, present in marks if present), 1)
     by_alembic = int(revision) if revision and revision.isdigit() else 1
     if found != actual or by_alembic != actual:
         raise DatabaseError(f"{db.display_url}: meta.schema_version says {found} but its tables "
