@@ -258,6 +258,34 @@ def test_db_commands(db_url: str) -> None:
     assert Store(db_url).info()["state"] == "current"
 
 
+def test_db_commands_never_create_or_touch(tmp_path: Path) -> None:
+    """`db upgrade` and `db info` on a mistyped path create nothing; `db upgrade` of an
+    empty file has nothing to migrate; `db info` of a current file leaves it byte-identical
+    (read-only: not even SQLite's WAL files appear)."""
+    def db(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "lrlbench", "db", *args],
+                              capture_output=True, text=True,
+                              env={**os.environ, "COLUMNS": "200"})
+
+    missing = tmp_path / "typo.sqlite"
+    for command in ("upgrade", "info"):
+        result = db(command, "--db", str(missing))
+        assert result.returncode == 2 and result.stderr.strip().endswith(
+            f"no database at {missing}; results are written by lrlbench run (or pass --db)")
+        assert not missing.exists()
+    empty = tmp_path / "empty.sqlite"
+    sqlite3.connect(empty).close()
+    result = db("upgrade", "--db", str(empty))
+    assert result.returncode == 2 and "holds no lrlbench results" in result.stderr
+    assert empty.stat().st_size == 0
+    current = tmp_path / "runs.sqlite"
+    Store(sqlite_url(current)).init_schema()
+    files, before = sorted(tmp_path.iterdir()), file_hash(current)
+    result = db("info", "--db", str(current))
+    assert result.returncode == 0 and "current" in result.stdout, result.stderr
+    assert sorted(tmp_path.iterdir()) == files and file_hash(current) == before
+
+
 def test_text_file_refused_untouched(tmp_path: Path) -> None:
     path = tmp_path / "runs.sqlite"
     path.write_text("step,return\n" * 100)

@@ -134,7 +134,8 @@ def test_registry_needs_no_edit_for_a_new_method(tmp_path, monkeypatch):
         "class Mine(Method):\n    '''My method.'''\n")
     monkeypatch.setattr(package, "__path__", [*package.__path__, str(extra)])
     info = get("mine")
-    assert info.summary == "My method." and info.build({"strength": 2.0}).config.strength == 2.0
+    assert info.category == "regularisation"
+    assert info.build({"strength": 2.0}).config.strength == 2.0
     with pytest.raises(ValueError, match=r"MineConfig\.strength = -1 is invalid"):
         info.build({"strength": -1})
     from lrlbench.methods import registry

@@ -93,6 +93,12 @@ def test_unreadable_and_invalid_toml(tmp_path):
     bad.write_text("name = ")
     with pytest.raises(SuiteError, match=r"bad\.toml: not valid TOML"):
         load_suite(bad)
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\xff\xfe name = 1")
+    with pytest.raises(SuiteError, match=r"binary\.toml: not a suite file \(not UTF-8"):
+        load_suite(binary)
+    with pytest.raises(SuiteError, match=r"zero: not a suite file \(larger than 1 MiB"):
+        load_suite("/dev/zero")
 
 
 def test_user_task_order_is_checked(suite):

@@ -16,6 +16,7 @@ import typer
 from rich.console import Console
 
 if TYPE_CHECKING:
+    from lrlbench.envs import Suite
     from lrlbench.runner.ray_executor import RayCluster
 
 EXECUTORS = ("local", "ray")
@@ -35,13 +36,34 @@ SuiteOption = Annotated[
 ]
 
 
-def load_suite_or_fail(path: Path | None):
+def load_suite_or_fail(path: Path | None) -> Suite:
     from lrlbench.envs import SuiteError, load_suite
 
     try:
         return load_suite(path)
     except SuiteError as e:
         raise UserError(str(e)) from None
+
+
+def load_recorded_suite(recorded: str) -> Suite:
+    """The suite an experiment recorded (`config["suite"]["path"]`): the shipped one is
+    recorded by its file name, a user's by the path it was given."""
+    from lrlbench.envs.suite import DEFAULT_SUITE
+
+    return load_suite_or_fail(None if recorded == DEFAULT_SUITE else Path(recorded))
+
+
+DEFAULT_DB = "runs.sqlite"
+
+DbOption = Annotated[str, typer.Option("--db", help="SQLAlchemy URL or SQLite file path.")]
+
+
+def db_url(db: str) -> str:
+    """`--db` as a URL (`lrlbench.db.connection.database_url`, imported here: --help stays
+    fast); an in-memory SQLite database is refused (`check_shared_db`)."""
+    from lrlbench.db.connection import database_url
+
+    return check_shared_db(database_url(db))
 
 
 EXPERIMENT_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]{0,63}")

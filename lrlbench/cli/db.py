@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import typer
 from rich.table import Table
 
-from lrlbench.cli.common import UserError, console
-from lrlbench.cli.run import DEFAULT_DB, DbOption, db_url
+from lrlbench.cli.common import DEFAULT_DB, DbOption, UserError, console, db_url
+
+if TYPE_CHECKING:
+    from lrlbench.db import Store
 
 app = typer.Typer(help="The results database: schema upgrades and information.",
                   no_args_is_help=True)
@@ -15,18 +19,19 @@ app = typer.Typer(help="The results database: schema upgrades and information.",
 @app.command()
 def upgrade(db: DbOption = DEFAULT_DB) -> None:
     """Migrate the database to this lrlbench's schema (an SQLite file is backed up first)."""
-    from lrlbench.db import DatabaseError, Store
+    from lrlbench.db import DatabaseError
     from lrlbench.db.schema import backup_path
 
     try:
-        store = Store(db_url(db))
+        store = _existing(db, writable=True)
+        if store.schema_version() is None:
+            raise UserError(f"{store.display_url} holds no lrlbench results (no tables yet); "
+                            "nothing to upgrade: results are written by lrlbench run")
         before, after = store.upgrade()
     except DatabaseError as e:
         raise UserError(str(e)) from None
     if before == after:
         console.print(f"{store.display_url}: already at schema {after}", highlight=False)
-    elif before is None:
-        console.print(f"{store.display_url}: created at schema {after}", highlight=False)
     else:
         backup = backup_path(store, before)
         console.print(f"{store.display_url}: upgraded from schema {before} to {after}"
@@ -37,11 +42,11 @@ def upgrade(db: DbOption = DEFAULT_DB) -> None:
 def info(db: DbOption = DEFAULT_DB) -> None:
     """Schema version, server, package versions, and the code revisions that computed each
     experiment's jobs (changes nothing)."""
-    from lrlbench.db import SCHEMA_VERSION, DatabaseError, Store
+    from lrlbench.db import SCHEMA_VERSION, DatabaseError
     from lrlbench.db.provenance import counted
 
     try:
-        store = Store(db_url(db))
+        store = _existing(db, writable=False)
         details = store.info()
         if store.schema_version() == SCHEMA_VERSION:  # older: revisions only after upgrade
             for name in store.experiment_names():
@@ -54,3 +59,19 @@ def info(db: DbOption = DEFAULT_DB) -> None:
     for key, value in details.items():
         table.add_row(key, value)
     console.print(table)
+
+
+def _existing(db: str, *, writable: bool) -> Store:
+    """A Store on a database that exists (these commands never create one), SQLite's
+    quick_check passed; read-only unless `writable`, so `info` cannot change a byte."""
+    from lrlbench.db import Store
+    from lrlbench.db.connection import sqlite_file
+
+    url = db_url(db)
+    path = sqlite_file(url)
+    if path is not None and not path.exists():
+        raise UserError(f"no database at {path}; results are written by lrlbench run "
+                        "(or pass --db)")
+    store = Store(url, read_only=not writable)
+    store.check_integrity()
+    return store

@@ -7,9 +7,14 @@ from typing import Annotated
 
 import typer
 
-from lrlbench.cli.common import UserError, console, load_suite_or_fail
-
-DbOption = Annotated[str, typer.Option("--db", help="SQLAlchemy URL or SQLite file path.")]
+from lrlbench.cli.common import (
+    DEFAULT_DB,
+    DbOption,
+    UserError,
+    console,
+    db_url,
+    load_recorded_suite,
+)
 
 
 def render_episode(
@@ -20,7 +25,7 @@ def render_episode(
         "--after-task", help="The policy after this task of the order (0-based; default: the "
         "job's last checkpoint).")] = None,
     seed: Annotated[int, typer.Option(help="Seed of the episode's start (reset noise).")] = 0,
-    db: DbOption = "runs.sqlite",
+    db: DbOption = DEFAULT_DB,
 ) -> None:
     """Replay a job's stored policy (its deterministic head for the task) for one episode and
     write it as an animation; the job's checkpoint must hold that point of its run."""
@@ -35,7 +40,7 @@ def render_episode(
     if out.suffix.lower() not in (".gif", ".mp4"):
         raise UserError(f"--out {out}: use a .gif or .mp4 file name")
     try:
-        store = open_store(db, create=False)
+        store = open_store(db_url(db), create=False)
         row = store.job(job)
         experiment = store.experiment(row.experiment_id)
         stored = store.experiment_config(row.experiment_id)
@@ -48,7 +53,7 @@ def render_episode(
     if not row.checkpoint or not Path(row.checkpoint).exists():
         raise UserError(f"job {job} kept no checkpoint (state {row.state}); nothing to replay")
     suite_path = stored["suite"]["path"]
-    suite = load_suite_or_fail(None if suite_path == "dclaw10.toml" else Path(suite_path))
+    suite = load_recorded_suite(suite_path)
     try:
         protocol = Protocol.from_dict(stored, suite)
         identity = checkpoint.Identity(database=database, experiment=experiment.name,

@@ -9,8 +9,7 @@ from typing import Annotated
 
 import typer
 
-from lrlbench.cli.common import UserError, console
-from lrlbench.cli.run import DEFAULT_DB, DbOption, db_url
+from lrlbench.cli.common import DEFAULT_DB, DbOption, UserError, console, db_url
 
 
 def export(

@@ -1,6 +1,6 @@
 """`lrlbench report`: Table 1 (alone or beside the paper's or another database's), the
-reference runs' learning table, the per-task forgetting table, rliable's comparisons, the
-paper's claims tested, or one figure.
+reference runs' learning table, the calibrated protocol they support, the per-task
+forgetting table, rliable's comparisons, the paper's claims tested, or one figure.
 
 Read-only: the database is never created or modified. Everything that leaves nothing to show
 (no database, no experiment, no complete run, mixed numbers of tasks; with --strict, jobs of
@@ -17,8 +17,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from lrlbench.cli.common import UserError, console, console_err
-from lrlbench.cli.run import DEFAULT_DB, DbOption, db_url
+from lrlbench.cli.common import DEFAULT_DB, DbOption, UserError, console, console_err, db_url
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -88,8 +87,9 @@ def report(
     from lrlbench.report.frames import ReportError, load_results
 
     _check_options((table, fig, learning, forgetting, comparisons, calibrate, claims),
-                   forgetting_over,
-                   ft_basis, against, fmt, out)
+                   forgetting_over, ft_basis, against, fmt, out)
+    _check_scope(table, fig, learning, calibrate, claims, against, algo=bool(algo),
+                 order=order is not None, strict=strict)
     methods = None if not algo or "all" in algo else list(dict.fromkeys(algo))
     try:
         if fig is not None:
@@ -156,6 +156,25 @@ def _check_options(mode: tuple[bool, str | None, bool, bool, bool, bool, bool],
                         "(.png, .svg, .pdf)")
     if out is not None and not out.absolute().parent.is_dir():
         raise UserError(f"cannot write {out}: {out.absolute().parent} is not a directory")
+
+
+def _check_scope(table: bool, fig: str | None, learning: bool, calibrate: bool, claims: bool,
+                 against: str | None, *, algo: bool, order: bool, strict: bool) -> None:
+    """Refuse a selection the chosen mode would silently ignore: the reference runs' reports
+    (--learning, --calibrate, --fig learning) read every task of every reference job, the
+    claims name their methods themselves, and only Table 1, the figures and the comparisons
+    check provenance (--strict)."""
+    reference = learning or calibrate or fig == "learning"
+    mode = ("--learning" if learning else "--calibrate" if calibrate else
+            "--fig learning" if fig == "learning" else "--claims" if claims else
+            "--table --against" if table and against is not None else None)
+    ignored = [name for name, given, applies in (
+        ("--algo", algo, not (reference or claims)),
+        ("--order", order, not reference),
+        ("--strict", strict, mode is None)) if given and not applies]
+    if ignored:
+        verb = "does" if len(ignored) == 1 else "do"
+        raise UserError(f"{' and '.join(ignored)} {verb} not apply to {mode}")
 
 
 def _emit(title: str, headers: Sequence[str], cells: list[list[str]], frame: pd.DataFrame,

@@ -11,13 +11,16 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from lrlbench.cli.common import (
+    DEFAULT_DB,
+    DbOption,
     Launch,
     SuiteOption,
     UserError,
     check_experiment_name,
     check_lease,
-    check_shared_db,
     console,
+    db_url,
+    load_recorded_suite,
     load_suite_or_fail,
     parse_duration,
 )
@@ -29,9 +32,6 @@ if TYPE_CHECKING:
     from lrlbench.runner.experiment import Protocol
     from lrlbench.runner.ray_executor import RayCluster
 
-DEFAULT_DB = "runs.sqlite"
-
-DbOption = Annotated[str, typer.Option("--db", help="SQLAlchemy URL or SQLite file path.")]
 ExperimentOption = Annotated[str | None, typer.Option(
     "--experiment", help="Experiment name (default: the preset and a hash of its settings "
     "for run; the latest experiment for resume and status).")]
@@ -55,14 +55,6 @@ CheckpointDirOption = Annotated[Path | None, typer.Option(
     "./lrlbench-checkpoints), in a subfolder per database id; on a cluster, a shared "
     "filesystem every node mounts at one path.",
     file_okay=False)]
-
-
-def db_url(db: str) -> str:
-    """`--db` as a URL (`lrlbench.db.connection.database_url`, imported here: --help stays
-    fast); an in-memory SQLite database is refused (`check_shared_db`)."""
-    from lrlbench.db.connection import database_url
-
-    return check_shared_db(database_url(db))
 
 
 def checkpoint_dir(url: str, experiment: str, database_id: str, root: Path | None = None
@@ -113,8 +105,14 @@ def _precision(precision: str, sets: dict[str, dict[str, Any]]) -> str:
     return precision
 
 
-def _split(value: str | None) -> list[str] | None:
-    return [v.strip() for v in value.split(",") if v.strip()] if value else None
+def _split(option: str, value: str | None) -> list[str] | None:
+    """A comma-separated list of task ids; given but empty is an error, not the default."""
+    if value is None:
+        return None
+    ids = [v.strip() for v in value.split(",") if v.strip()]
+    if not ids:
+        raise UserError(f"{option} {value!r} names no task; give task ids, e.g. T3,T1,T7")
+    return ids
 
 
 def run(
@@ -124,7 +122,9 @@ def run(
     order: Annotated[str | None, typer.Option(help="An explicit order, e.g. T3,T1,T7.")] = None,
     seeds: Annotated[int, typer.Option(help="Seeds 0..N-1 per (method, order).")] = 1,
     workers: WorkersOption = None,
-    preset: Annotated[str, typer.Option(help="paper, quick or smoke.")] = "paper",
+    preset: Annotated[str, typer.Option(help="paper, quick, smoke or paper-code (the "
+                                        "authors' code's protocol; tasks/presets.toml).")]
+    = "paper",
     steps_per_task: Annotated[int | None, typer.Option(help="Override the preset's steps.")]
     = None,
     tasks: Annotated[str | None, typer.Option(help="Restrict to these tasks, e.g. T0,T3.")]
@@ -179,6 +179,10 @@ def run(
         raise UserError(f"--seeds must be > 0, got {seeds}")
     if steps_per_task is not None and steps_per_task <= 0:
         raise UserError(f"--steps-per-task must be > 0, got {steps_per_task}")
+    explicit, subset = _split("--order", order), _split("--tasks", tasks)
+    if explicit is not None and (orders is not None or subset is not None):
+        raise UserError("--order is the one order to run; give it without --orders and "
+                        "--tasks (those choose orders from the suite)")
     try:
         methods = resolve_methods(algo)
         sets = parse_sets(set_ or [])
@@ -186,8 +190,8 @@ def run(
             sets.setdefault("sac", {})["precision"] = _precision(precision, sets)
         sets.setdefault("runner", {})["lease_seconds"] = lease_seconds
         protocol = build_protocol(s, presets[preset], sets, steps_per_task)
-        grid = Grid(methods, resolve_orders(s, _split(tasks) or presets[preset]["tasks"],
-                                            orders, _split(order)), list(range(seeds)))
+        grid = Grid(methods, resolve_orders(s, subset or presets[preset]["tasks"], orders,
+                                            explicit), list(range(seeds)))
     except ExperimentError as e:
         raise UserError(str(e)) from None
     url = db_url(db)
@@ -238,7 +242,7 @@ def resume(
     found = _named_experiment(store, experiment)
     name, exp_id, stored = found.name, found.id, found.config
     suite_path = stored["suite"]["path"]
-    suite = load_suite_or_fail(None if suite_path == "dclaw10.toml" else Path(suite_path))
+    suite = load_recorded_suite(suite_path)
     try:
         protocol = dataclasses.replace(Protocol.from_dict(stored, suite),
                                        lease_seconds=lease_seconds)

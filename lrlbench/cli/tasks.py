@@ -67,7 +67,9 @@ def check(
     for t in s.tasks.values():
         try:
             env = load_flat(t.id, seed=seed, suite=s)
-            random_ret, _ = env.rollout(lambda _obs: rng.uniform(-1, 1, 9).astype(np.float32))
+            act_dim = env.action_dim
+            random_ret, _ = env.rollout(
+                lambda _obs, n=act_dim: rng.uniform(-1, 1, n).astype(np.float32))
             scripted_ret, ok = env.rollout(ScriptedGait(env))
         except Exception as e:  # a suite edit can break compilation: report, keep checking
             failures.append(f"{t.id}: {type(e).__name__}: {e}")

@@ -15,6 +15,7 @@ from lrlbench.cli.common import SuiteOption, UserError, console, load_suite_or_f
 if TYPE_CHECKING:
     from lrlbench.db import EvalRow, TrainRow
     from lrlbench.envs import Suite
+    from lrlbench.runner.drift import DriftRow
     from lrlbench.runner.loop import TaskProgress
     from lrlbench.sac.config import SACConfig
 
@@ -102,7 +103,7 @@ class CurveSink:
     def save_checkpoint(self, state: dict[str, Any]) -> None:
         pass
 
-    def write_drift(self, rows: Sequence[Any]) -> None:
+    def write_drift(self, rows: Sequence[DriftRow]) -> None:
         pass  # one task: nothing for its policy to drift across
 
     def on_episode(self, task_index: int, progress: TaskProgress, global_step: int) -> None:

@@ -16,7 +16,8 @@ from lrlbench.envs.suite import Suite
 
 
 class RenderError(RuntimeError):
-    """No OpenGL backend could be loaded for off-screen rendering."""
+    """An episode cannot be rendered or written: no OpenGL backend for off-screen rendering,
+    an unsupported file suffix, or ffmpeg missing or failing (.mp4)."""
 
 
 def render_task(suite: Suite, task_id: str, height: int = 240, width: int = 320) -> np.ndarray:

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 DEFAULT_SUITE = "dclaw10.toml"
+MAX_SUITE_BYTES = 2**20
 GEOM_TYPES = ("box", "cylinder", "sphere", "polygon", "prism")
 # Number of size values each geom type takes (half-extents, radii, half-heights).
 _SIZE_LEN = {"box": 3, "cylinder": 2, "sphere": 1, "polygon": 2, "prism": 1}
@@ -389,9 +390,18 @@ def load_suite(path: str | Path | None = None) -> Suite:
     else:
         file = str(path)
         try:
-            text = Path(path).read_text()
+            with Path(path).open("rb") as f:  # bounded: /dev/zero must not hang the tool
+                raw = f.read(MAX_SUITE_BYTES + 1)
         except OSError as e:
             raise SuiteError(f"{file}: cannot read suite file ({e.strerror})") from None
+        if len(raw) > MAX_SUITE_BYTES:
+            raise SuiteError(f"{file}: not a suite file (larger than "
+                             f"{MAX_SUITE_BYTES // 2**20} MiB; the shipped one is 4 KiB)")
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise SuiteError(f"{file}: not a suite file (not UTF-8 text; a suite is TOML)"
+                             ) from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:

@@ -74,7 +74,11 @@ class ClonExConfig:
 
 def gaussian_kl(mean: Tensor, log_std: Tensor, ref_mean: Tensor, ref_log_std: Tensor
                 ) -> Tensor:
-    """KL(N(mean, σ²) ‖ N(ref_mean, σ_ref²)) of diagonal Gaussians, summed over the last dim."""
+    """KL(N(mean, σ²) ‖ N(ref_mean, σ_ref²)) of diagonal Gaussians, summed over the last dim.
+
+    The same KL as `lrlbench.runner.drift.gaussian_kl` (the drift measure) in other arithmetic:
+    sharing one would move ClonEx's loss or the stored drift in the last bits, so each keeps
+    its own and both are tested against torch.distributions."""
     ratio = (2.0 * (log_std - ref_log_std)).exp()
     gap = (mean - ref_mean).square() * (-2.0 * ref_log_std).exp()
     return (ref_log_std - log_std + 0.5 * (ratio + gap - 1.0)).sum(-1)

@@ -25,7 +25,6 @@ class MethodInfo:
     cls: type[Method]
     config_cls: type
     category: str
-    summary: str
 
     def config(self, overrides: dict[str, Any] | None = None) -> Any:
         """The method's config: its defaults with `overrides` applied and validated (the
@@ -55,8 +54,7 @@ def register(name: str, config: type, category: str) -> Callable[[type[Method]],
     def decorate(cls: type[Method]) -> type[Method]:
         if name in _REGISTRY and _REGISTRY[name].cls is not cls:
             raise ValueError(f"method name {name!r} is registered twice")
-        summary = (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else ""
-        _REGISTRY[name] = MethodInfo(name, cls, config, category, summary)
+        _REGISTRY[name] = MethodInfo(name, cls, config, category)
         cls.name = name
         return cls
 

@@ -83,7 +83,7 @@ def forward_transfer(results: Results, job_ids: np.ndarray, basis: str = DEFAULT
     ref_curves = task_curves(results, ref_ids, basis)
     runs = task_curves(results, job_ids, basis)
     if basis == "return":
-        low, high = _return_scale(results, ref_ids, ref_curves)
+        low, high = _return_scale(results, ref_curves)
         for frame in (ref_curves, runs):
             frame["y"] = metrics.normalise(frame.y.to_numpy(), frame.task_id.map(low).to_numpy(),
                                            frame.task_id.map(high).to_numpy())
@@ -108,8 +108,7 @@ def forward_transfer(results: Results, job_ids: np.ndarray, basis: str = DEFAULT
     return Transfer(per_run.reindex(job_ids).to_numpy(), "; ".join(notes) or None)
 
 
-def _return_scale(results: Results, ref_ids: np.ndarray, ref_curves: pd.DataFrame
-                  ) -> tuple[pd.Series, pd.Series]:
+def _return_scale(results: Results, ref_curves: pd.DataFrame) -> tuple[pd.Series, pd.Series]:
     """Per task id: the random reference's return (0) and the reference runs' best (1)."""
     high = ref_curves.groupby(["task_id", "job_id"]).y.max().groupby(level="task_id").mean()
     low = results.random_returns()

@@ -95,7 +95,8 @@ class Sink(Protocol):
 
 @dataclass
 class MemorySink:
-    """Keeps everything in memory: the tests' sink, and `lrlbench train`'s."""
+    """Keeps everything in memory, for the tests and for library users who want a run's rows
+    without a database (`lrlbench train` writes CSV through its own sink)."""
 
     evaluations: list[EvalRow] = field(default_factory=list)
     train_log: list[TrainRow] = field(default_factory=list)

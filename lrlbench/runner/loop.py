@@ -1,6 +1,7 @@
-"""The training loop for one task: act, step, store, update, and evaluate periodically.
+"""The training loop of one phase: act, step, store, update; and one task's evaluation.
 
-The lifelong engine calls `train_tasks` once per phase: a task of an order, or all tasks at once.
+The lifelong engine calls `train_tasks` once per phase (a task of an order, or all tasks at
+once, multitask); its per-step callback is where the engine evaluates periodically.
 Evaluation uses its own environment instance so it never disturbs the training episode.
 """
 
