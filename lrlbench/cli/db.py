@@ -65,13 +65,10 @@ def _existing(db: str, *, writable: bool) -> Store:
     """A Store on a database that exists (these commands never create one), SQLite's
     quick_check passed; read-only unless `writable`, so `info` cannot change a byte."""
     from lrlbench.db import Store
-    from lrlbench.db.connection import sqlite_file
+    from lrlbench.db.store import refuse_missing
 
     url = db_url(db)
-    path = sqlite_file(url)
-    if path is not None and not path.exists():
-        raise UserError(f"no database at {path}; results are written by lrlbench run "
-                        "(or pass --db)")
+    refuse_missing(url)  # DatabaseError: the caller's one line
     store = Store(url, read_only=not writable)
     store.check_integrity()
     return store

@@ -74,6 +74,15 @@ class Store(Database):
         return names[-1] if names else None
 
 
+def refuse_missing(url: str) -> None:
+    """A SQLite file that is not there is refused (DatabaseError), never created: a mistyped
+    --db must not leave an empty database behind."""
+    path = sqlite_file(url)
+    if path is not None and not path.exists():
+        raise DatabaseError(f"no database at {path}; results are written by lrlbench run (or "
+                            f"pass --db)")
+
+
 def open_store(db: str, *, create: bool = True, writable: bool | None = None) -> Store:
     """A Store on `db` (a URL or a SQLite file path), its integrity checked (SQLite's
     quick_check) and marked as lrlbench's. create=True makes the schema if the database is
@@ -82,10 +91,8 @@ def open_store(db: str, *, create: bool = True, writable: bool | None = None) ->
     opens a SQLite file read-only, so reading cannot change a byte of it (not even a 0-byte
     file). Errors: one-line StoreError."""
     url = database_url(db)
-    path = sqlite_file(url)
-    if not create and path is not None and not path.exists():
-        raise DatabaseError(f"no database at {path}; results are written by lrlbench run (or "
-                            f"pass --db)")
+    if not create:
+        refuse_missing(url)
     store = Store(url, read_only=not (create if writable is None else writable))
     try:
         store.check_integrity()
