@@ -107,3 +107,17 @@ def test_user_task_order_is_checked(suite):
         suite.check_order(["T3", "T10"])
     with pytest.raises(SuiteError, match="repeats task 'T3'"):
         suite.check_order(["T3", "T3"])
+
+
+def test_a_user_file_named_like_the_shipped_one_is_recorded_as_the_users(tmp_path, monkeypatch):
+    """`--suite dclaw10.toml` in the working directory is the user's file, and `resume`
+    (which reloads the recorded path) must load that file again, not the shipped suite."""
+    from lrlbench.cli.common import load_recorded_suite
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "dclaw10.toml").write_text(
+        SHIPPED.read_text().replace('name = "dclaw10"', 'name = "mine"'))
+    recorded = load_suite(Path("dclaw10.toml")).path
+    assert recorded == "./dclaw10.toml"
+    assert load_recorded_suite(recorded).name == "mine"
+    assert load_recorded_suite(load_suite().path).name == "dclaw10"

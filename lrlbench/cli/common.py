@@ -47,7 +47,8 @@ def load_suite_or_fail(path: Path | None) -> Suite:
 
 def load_recorded_suite(recorded: str) -> Suite:
     """The suite an experiment recorded (`config["suite"]["path"]`): the shipped one is
-    recorded by its file name, a user's by the path it was given."""
+    recorded by its bare file name, a user's by the path it was given (`./dclaw10.toml` for
+    a user's file of the shipped name: `load_suite`)."""
     from lrlbench.envs.suite import DEFAULT_SUITE
 
     return load_suite_or_fail(None if recorded == DEFAULT_SUITE else Path(recorded))

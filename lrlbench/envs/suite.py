@@ -388,7 +388,11 @@ def load_suite(path: str | Path | None = None) -> Suite:
         resource = importlib.resources.files("lrlbench.tasks") / DEFAULT_SUITE
         text, file = resource.read_text(), DEFAULT_SUITE
     else:
+        # The shipped suite is recorded by its bare name; a user's file of that name in the
+        # working directory is recorded as ./dclaw10.toml, so a resume reloads the user's file.
         file = str(path)
+        if file == DEFAULT_SUITE:
+            file = f"./{file}"
         try:
             with Path(path).open("rb") as f:  # bounded: /dev/zero must not hang the tool
                 raw = f.read(MAX_SUITE_BYTES + 1)
