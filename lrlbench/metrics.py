@@ -13,8 +13,12 @@ before any training (the "initial" evaluations). Formulas: docs/metrics.md.
 - Zero-shot FWT = 1/(K−1) Σ_{j≥1} (p[j−1, j] − b_j): what tasks 0..j−1 gave task j before its
   own training, against the untrained policy (Lopez-Paz & Ranzato's FWT).
 - Continual World's FT_i = (AUC_i − AUC_i^ref)/(1 − AUC_i^ref), on normalised curves.
-- Forgetting F_j = p[j, j] − p[K−1, j] for j < K−1; its mean over the K−1 earlier tasks
-  (default, = −BWT on returns) or over all K with the last counting 0 (Continual World).
+- Forgetting, two measures (`FORGETTING_MEASURES`). "max" (default; Chaudhry et al., ECCV
+  2018): F_j = max_{j≤l<K−1} p[l, j] − p[K−1, j], the drop from the best the task ever was
+  once trained, averaged over the K−1 earlier tasks. "cw" (Continual World, Wołczyk et al.
+  2021): F_j = p[j, j] − p[K−1, j], the drop from the end of the task's own training,
+  averaged over all K (the last counting 0). Only "max" adds to BWT: the mean of the "cw"
+  F_j over the earlier tasks is −BWT.
 - Final success = mean_j success[K−1, j] (success rates in [0, 1]).
 
 With K = 1 there is no earlier or later task: BWT, FWT and forgetting are NaN (not 0, which
@@ -44,12 +48,6 @@ def _check_square(p: np.ndarray) -> int:
     return p.shape[-1]
 
 
-def average_performance(p: np.ndarray) -> np.ndarray:
-    """P (= ACC): (..., K, K) → (...), the mean return over all tasks after the last one."""
-    _check_square(p)
-    return p[..., -1, :].mean(axis=-1)
-
-
 def backward_transfer(p: np.ndarray) -> np.ndarray:
     """BWT: (..., K, K) → (...); NaN for K = 1."""
     k = _check_square(p)
@@ -71,24 +69,29 @@ def zero_shot_transfer(p: np.ndarray, initial: np.ndarray) -> np.ndarray:
     return (above_diagonal - initial[..., 1:]).mean(axis=-1)
 
 
-def forgetting(p: np.ndarray) -> np.ndarray:
-    """F_j = p[j, j] − p[K−1, j]: (..., K, K) → (..., K−1); empty for K = 1."""
-    _check_square(p)
-    return np.diagonal(p, axis1=-2, axis2=-1)[..., :-1] - p[..., -1, :-1]
+FORGETTING_MEASURES = ("max", "cw")  # Chaudhry et al.'s (the default), Continual World's
 
 
-FORGETTING_OVER = ("earlier", "all")  # mean over the K−1 earlier tasks, or over all K (CW)
+def forgetting(p: np.ndarray, measure: str = "cw") -> np.ndarray:
+    """Per earlier task j < K−1, (..., K, K) → (..., K−1), empty for K = 1: "cw",
+    F_j = p[j, j] − p[K−1, j]; "max", F_j = max_{j≤l<K−1} p[l, j] − p[K−1, j] (≥ "cw")."""
+    k = _check_square(p)
+    if measure not in FORGETTING_MEASURES:
+        raise ValueError(f"measure must be one of {FORGETTING_MEASURES}, got {measure!r}")
+    if measure == "cw":
+        return np.diagonal(p, axis1=-2, axis2=-1)[..., :-1] - p[..., -1, :-1]
+    trained = np.arange(k - 1)[:, None] >= np.arange(k - 1)[None, :]  # rows l ≥ column j
+    best = np.where(trained, p[..., :-1, :-1], -np.inf).max(axis=-2, initial=-np.inf)
+    return best - p[..., -1, :-1]
 
 
-def mean_forgetting(p: np.ndarray, over: str = "earlier") -> np.ndarray:
-    """Mean forgetting: (..., K, K) → (...); NaN for K = 1. over="earlier" divides Σ F_j by
-    K−1; over="all" by K, the last task counting 0 (Continual World's convention)."""
-    if over not in FORGETTING_OVER:
-        raise ValueError(f"over must be one of {FORGETTING_OVER}, got {over!r}")
-    f = forgetting(p)
+def mean_forgetting(p: np.ndarray, measure: str = "max") -> np.ndarray:
+    """Mean forgetting, (..., K, K) → (...), NaN for K = 1: "max" over the K−1 earlier tasks
+    (Chaudhry et al.), "cw" over all K with the last counting 0 (Continual World)."""
+    f = forgetting(p, measure)
     if f.shape[-1] == 0:
         return np.full(p.shape[:-2], np.nan)
-    return f.sum(axis=-1) / (f.shape[-1] + (over == "all"))
+    return f.sum(axis=-1) / (f.shape[-1] + (measure == "cw"))
 
 
 def best_performance(points: np.ndarray) -> np.ndarray:
@@ -99,31 +102,22 @@ def best_performance(points: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(means), means, np.nan)
 
 
-def final_success(success: np.ndarray) -> np.ndarray:
-    """Mean success rate over all tasks after the last one: (..., K, K) → (...)."""
-    _check_square(success)
-    return success[..., -1, :].mean(axis=-1)
-
-
 @dataclass(frozen=True)
 class RunMetrics:
-    """Every per-run metric for a stack of runs; each field has the stack's shape (...)."""
+    """The transfer metrics of a stack of runs; each field has the stack's shape (...). P and
+    success are read from the last row (`report.frames.Results.final_rows`), which the
+    multitask upper bound's single-row p also has."""
 
-    performance: np.ndarray
     bwt: np.ndarray
     fwt: np.ndarray  # zero-shot FWT against the initial evaluation
     forgetting: np.ndarray
-    success: np.ndarray
 
 
-def run_metrics(p: np.ndarray, success: np.ndarray, initial: np.ndarray, *,
-                forgetting_over: str = "earlier") -> RunMetrics:
-    """All matrix metrics at once: p and success (..., K, K), initial (..., K)."""
-    if success.shape != p.shape:
-        raise ValueError(f"success must have p's shape {p.shape}, got {success.shape}")
-    return RunMetrics(average_performance(p), backward_transfer(p),
-                      zero_shot_transfer(p, initial), mean_forgetting(p, forgetting_over),
-                      final_success(success))
+def run_metrics(p: np.ndarray, initial: np.ndarray, *,
+                forgetting_measure: str = "max") -> RunMetrics:
+    """All transfer metrics at once: p (..., K, K), initial (..., K)."""
+    return RunMetrics(backward_transfer(p), zero_shot_transfer(p, initial),
+                      mean_forgetting(p, forgetting_measure))
 
 
 @dataclass(frozen=True)
@@ -271,17 +265,6 @@ def bootstrap_ci(statistic: Callable[..., np.ndarray], *scores: np.ndarray,
     tail = (1 - confidence) / 2 * 100
     low, high = np.percentile(samples, [tail, 100 - tail], axis=0)
     return point, low, high
-
-
-def difference_with_ci(a: np.ndarray, b: np.ndarray, *, reps: int = BOOTSTRAP_REPS,
-                       seed: int = 0, confidence: float = CONFIDENCE
-                       ) -> tuple[float, float, float]:
-    """mean(a) − mean(b) of two independent samples (one value per run) and its bootstrap
-    percentile interval, each sample resampled on its own: (diff, low, high)."""
-    point, low, high = bootstrap_ci(lambda x, y: x.mean(axis=(-2, -1)) - y.mean(axis=(-2, -1)),
-                                    np.asarray(a, float)[:, None], np.asarray(b, float)[:, None],
-                                    reps=reps, seed=seed, confidence=confidence)
-    return float(point), float(low), float(high)
 
 
 def welch_interval(samples: Sequence[np.ndarray], weights: Sequence[float], *,

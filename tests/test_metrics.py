@@ -18,14 +18,12 @@ SUCCESS = np.array([[1.0, 0.0, 0.0],
 
 
 def test_hand_computed_3x3() -> None:
-    assert metrics.average_performance(P) == pytest.approx((3 + 6 + 30) / 3)
     # BWT: ((3 − 10) + (6 − 20)) / 2
     assert metrics.backward_transfer(P) == pytest.approx(-10.5)
     # FWT: ((p[0,1] − b1) + (p[1,2] − b2)) / 2 = ((0 + 2) + (2 + 3)) / 2
     assert metrics.zero_shot_transfer(P, B) == pytest.approx(3.5)
     np.testing.assert_allclose(metrics.forgetting(P), [10 - 3, 20 - 6])
-    assert metrics.mean_forgetting(P) == pytest.approx(10.5)
-    assert metrics.final_success(SUCCESS) == pytest.approx(0.5)
+    assert metrics.mean_forgetting(P) == pytest.approx(10.5)  # no task rose after its own
 
 
 def test_no_forgetting_and_pure_transfer() -> None:
@@ -38,25 +36,22 @@ def test_no_forgetting_and_pure_transfer() -> None:
 
 def test_stacks_of_runs_score_each_run() -> None:
     stack = np.stack([P, P + 1.0])
-    run = metrics.run_metrics(stack, np.stack([SUCCESS, SUCCESS]), np.stack([B, B]))
-    np.testing.assert_allclose(run.performance, [13.0, 14.0])
+    run = metrics.run_metrics(stack, np.stack([B, B]))
     np.testing.assert_allclose(run.bwt, [-10.5, -10.5])
     np.testing.assert_allclose(run.fwt, [3.5, 4.5])  # same b, every p one higher
     np.testing.assert_allclose(run.forgetting, [10.5, 10.5])
-    np.testing.assert_allclose(run.success, [0.5, 0.5])
 
 
 def test_single_task_transfer_is_undefined() -> None:
     p = np.array([[7.0]])
-    run = metrics.run_metrics(p, np.array([[1.0]]), np.array([0.0]))
-    assert run.performance == 7.0 and run.success == 1.0
+    run = metrics.run_metrics(p, np.array([0.0]))
     assert np.isnan(run.bwt) and np.isnan(run.fwt) and np.isnan(run.forgetting)
-    assert metrics.forgetting(p).shape == (0,)
+    assert metrics.forgetting(p).shape == (0,) and metrics.forgetting(p, "max").shape == (0,)
 
 
 def test_shapes_checked() -> None:
     with pytest.raises(ValueError, match=r"\(\.\.\., K, K\)"):
-        metrics.average_performance(np.zeros((2, 3)))
+        metrics.backward_transfer(np.zeros((2, 3)))
     with pytest.raises(ValueError, match="initial must have shape"):
         metrics.zero_shot_transfer(P, np.zeros(2))
 
@@ -107,13 +102,25 @@ def test_bootstrap_missing_runs_and_single_run() -> None:
 # -- issue 15: P_best, both forgettings, curves, Continual World's FT, rliable's comparisons --
 
 
-def test_forgetting_over_earlier_or_all_tasks() -> None:
-    # F = [7, 14]: over the K−1 earlier tasks 10.5; Continual World's (the last counting 0) 7
-    assert metrics.mean_forgetting(P) == pytest.approx(10.5)
-    assert metrics.mean_forgetting(P, "all") == pytest.approx(21 / 3)
-    assert np.isnan(metrics.mean_forgetting(np.array([[1.0]]), "all"))
-    with pytest.raises(ValueError, match="over must be one of"):
-        metrics.mean_forgetting(P, "last")
+def test_forgetting_chaudhry_and_continual_world() -> None:
+    # Task 0 peaks after task 1 (12 > 10), then ends at 3: Chaudhry's F_0 = 12 − 3 = 9, from
+    # the best it ever was once trained; Continual World's F_0 = 10 − 3 = 7, from the end of
+    # its own training. Task 1: 20 − 6 = 14 both ways. Zero-shot rows (l < j) never count:
+    # p[0, 1] = 25 comes before task 1 was trained.
+    p = np.array([[10.0, 25.0, 0.0],
+                  [12.0, 20.0, 2.0],
+                  [3.0, 6.0, 30.0]])
+    np.testing.assert_allclose(metrics.forgetting(p, "max"), [9, 14])
+    np.testing.assert_allclose(metrics.forgetting(p, "cw"), [7, 14])
+    assert metrics.mean_forgetting(p) == pytest.approx(23 / 2)  # over the K−1 earlier tasks
+    assert metrics.mean_forgetting(p, "cw") == pytest.approx(21 / 3)  # over all K, last 0
+    # Continual World's mean over the earlier tasks would be −BWT: nothing Table 1 lacks
+    assert metrics.forgetting(p, "cw").mean() == pytest.approx(-metrics.backward_transfer(p))
+    stack = np.stack([p, P])
+    np.testing.assert_allclose(metrics.mean_forgetting(stack), [11.5, 10.5])
+    assert np.isnan(metrics.mean_forgetting(np.array([[1.0]]), "cw"))
+    with pytest.raises(ValueError, match="measure must be one of"):
+        metrics.mean_forgetting(P, "earlier")
 
 
 def test_best_performance_skips_points_missing_a_task() -> None:
@@ -182,14 +189,6 @@ def test_stratified_bootstrap_ci_of_comparisons() -> None:
     assert metrics.bootstrap_ci(metrics.optimality_gap, same, reps=100)[1:] == (0.5, 0.5)
     _, low, high = metrics.bootstrap_ci(metrics.optimality_gap, SCORES_X[:1])
     assert np.isnan(low) and np.isnan(high)
-
-
-def test_difference_with_ci() -> None:
-    diff, low, high = metrics.difference_with_ci(np.array([10.0, 12.0, 11.0]),
-                                                 np.array([1.0, 2.0, 3.0]), reps=500)
-    assert diff == pytest.approx(9.0) and 0 < low <= diff <= high
-    diff, low, high = metrics.difference_with_ci(np.array([5.0]), np.array([4.0]))
-    assert diff == 1.0 and np.isnan(low) and np.isnan(high)
 
 
 def test_spearman_by_hand() -> None:

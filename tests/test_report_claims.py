@@ -59,6 +59,7 @@ FORWARD_RUNS = {
 }
 SAC_REVERSE = p_of(1500, [300, 300, 1500])  # P 700 on the reverse order
 ER_REVERSE_SPREAD = 300.0  # ER on the reverse order: its forward means, noisy seeds
+TOST_SPREAD = 115.0  # APD's seeds on both orders in experiment "tost": see its test
 
 
 def p_final(method: str) -> np.ndarray:
@@ -93,6 +94,15 @@ def url(tmp_path_factory: pytest.TempPathFactory) -> str:
         for method in ("sac", "random", "er"):  # no oracle
             p, _, spread = FORWARD_RUNS[method]
             add_job(store, partial, method, "forward", FORWARD, seed, p=p + spread * OFFSETS[seed])
+    tost = store.get_or_create_experiment("tost", {"sac": {"steps_per_task": STEPS}},
+                                          provenance=PROV)
+    for seed in range(3):
+        for method in ("random", "oracle"):
+            p, _, spread = FORWARD_RUNS[method]
+            add_job(store, tost, method, "forward", FORWARD, seed, p=p + spread * OFFSETS[seed])
+        for order, tasks in (("forward", FORWARD), ("reverse", REVERSE)):
+            add_job(store, tost, "apd", order, tasks, seed,
+                    p=FORWARD_RUNS["apd"][0] + TOST_SPREAD * OFFSETS[seed])
     single = store.get_or_create_experiment("single", {"sac": {"steps_per_task": STEPS}},
                                             provenance=PROV)
     for seed in range(3):
@@ -223,6 +233,18 @@ def test_order_robustness_is_an_equivalence_test(verdicts: list) -> None:
     for other in ("ER", "CLOS", "SAC"):  # always shown, even when it cannot be decided
         v = find(verdicts, f"10 APD is more robust to the order than {other}", "final")
         assert v.verdict == UNRESOLVED
+
+
+def test_order_equivalence_is_two_one_sided_tests_at_5_percent(url: str) -> None:
+    """Equal order means, seeds ±115 on each: the pair's 90 % Welch interval (±200 at 4
+    degrees of freedom) lies inside the ±230 margin, its 95 % one (±261) does not. Two
+    one-sided tests at 5 % each are the 90 % interval: robust, where requiring the 95 %
+    interval inside would test at 2.5 % and call it not resolvable."""
+    pair = (p_final("apd")[:1] + TOST_SPREAD * OFFSETS,) * 2
+    assert metrics.welch_interval(pair, (1.0, -1.0), confidence=0.90)[2] < 230
+    assert metrics.welch_interval(pair, (1.0, -1.0))[2] > 230
+    verdicts = claims_table(load_results(url, "tost")).verdicts
+    assert find(verdicts, "10 APD is robust", "final").verdict == SUPPORTED
 
 
 def test_section7_groups(verdicts: list) -> None:

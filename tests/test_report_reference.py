@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import typer
 from rich.console import Console
+from scipy import stats
 from typer.testing import CliRunner
 
 from lrlbench.cli.common import UserError
@@ -142,7 +143,7 @@ def test_table_with_multitask_p_best_and_ft(results) -> None:
     assert l2["P_best"] == pytest.approx(50) and l2["forgetting"] == pytest.approx(50)
     assert table.has_ft and any("post hoc" in n for n in table.notes)
     assert "reference" not in set(table.frame.method)
-    cw = method_table(results, ["l2"], forgetting_over="all", reps=10).frame.forgetting[0]
+    cw = method_table(results, ["l2"], forgetting_measure="cw", reps=10).frame.forgetting[0]
     assert cw == pytest.approx(25)  # (100 − 50 + 0) / 2
 
 
@@ -152,6 +153,12 @@ def test_per_task_forgetting_table(results) -> None:
     assert frame.loc["l2", "T0"] == 50 and np.isnan(frame.loc["l2", "T1"])
     assert frame.loc["sac", "T0"] == pytest.approx((600 + 400 + 390 + 410) / 4)
     assert "multitask" not in frame.index
+    # its mean is Table 1's, measure for measure
+    for measure in ("max", "cw"):
+        mean = forgetting_table(results, measure=measure)["mean"]
+        table = method_table(results, forgetting_measure=measure, reps=10).frame
+        for method, value in mean.items():
+            assert value == pytest.approx(table.forgetting[table.method == method].item())
 
 
 def test_against_paper_spearman(results) -> None:
@@ -172,6 +179,10 @@ def test_against_another_database(url: str, tmp_path: Path) -> None:
     rows = {r["method"]: r for r in csv.DictReader(StringIO(result.stdout))}
     assert float(rows["sac"]["diff"]) == pytest.approx(100) and rows["sac"]["differs"] == "True"
     assert float(rows["l2"]["diff"]) == 0 and rows["l2"]["differs"] == "False"
+    # Welch's t interval, not a bootstrap's (too narrow at a few runs a side): sac's P per run
+    # 700, 700, 705, 695 on both sides (shifted), variance 50/3 each, 6 degrees of freedom
+    half = stats.t.ppf(0.975, 6) * (2 * 50 / 3 / 4) ** 0.5
+    assert float(rows["sac"]["low"]) == pytest.approx(100 - half)
     assert rows["multitask"]["low"] == ""  # one run on each side: no interval
     other = build(tmp_path / "c.sqlite", protocol={**PROTOCOL, "eval_every": 25})
     message = user_error(run_cli("--table", "--db", url, "--against", f"{other}:exp"))

@@ -39,8 +39,8 @@ def report(
         "--learning", help="Per task of the reference runs: first step reaching --threshold, "
         "best and final return, final success, over seeds.")] = False,
     forgetting: Annotated[bool, typer.Option(
-        "--forgetting", help="Per method and task: forgetting F_j = p(j, j) − p(K−1, j).")]
-    = False,
+        "--forgetting", help="Per method and task: forgetting F_j (--forgetting-measure), "
+        "and Table 1's mean.")] = False,
     comparisons: Annotated[bool, typer.Option(
         "--comparisons", help="rliable's optimality gap per method and probability of "
         "improvement per pair, 95 % CIs, on final return / --threshold.")] = False,
@@ -56,9 +56,10 @@ def report(
     threshold: Annotated[float, typer.Option(
         "--threshold", help="Return that counts as learned (--learning, --fig learning); "
         "the score unit of --comparisons and --fig profiles.")] = 900.0,
-    forgetting_over: Annotated[str, typer.Option(
-        "--forgetting-over", help="Table's mean forgetting over the K−1 'earlier' tasks, or "
-        "'all' K, the last counting 0 (Continual World).")] = "earlier",
+    forgetting_measure: Annotated[str, typer.Option(
+        "--forgetting-measure", help="'max': max over l in [j, K−1) of p(l, j) − p(K−1, j), "
+        "mean over the K−1 earlier tasks (Chaudhry et al.); 'cw': p(j, j) − p(K−1, j), mean "
+        "over all K (Continual World; it equals −BWT·(K−1)/K).")] = "max",
     ft_basis: Annotated[str, typer.Option(
         "--ft-basis", help="Continual World's FT on 'return' (normalised by the random and "
         "reference runs) or 'success'.")] = "return",
@@ -87,9 +88,9 @@ def report(
     from lrlbench.report.frames import ReportError, load_results
 
     _check_options((table, fig, learning, forgetting, comparisons, calibrate, claims),
-                   forgetting_over, ft_basis, against, fmt, out)
-    _check_scope(table, fig, learning, calibrate, claims, against, algo=bool(algo),
-                 order=order is not None, strict=strict)
+                   forgetting_measure, ft_basis, against, fmt, out)
+    _check_scope(table, fig, learning, calibrate, claims, forgetting, against,
+                 algo=bool(algo), order=order is not None, strict=strict)
     methods = None if not algo or "all" in algo else list(dict.fromkeys(algo))
     try:
         if fig is not None:
@@ -112,23 +113,23 @@ def report(
         elif claims:
             _claims(results, order, threshold, fmt, out)
         elif forgetting:
-            _forgetting(results, methods, order, fmt, out)
+            _forgetting(results, methods, order, forgetting_measure, fmt, out)
         elif comparisons:
             _comparisons(results, methods, order, threshold, fmt, out, strict)
         elif against is not None:
             _against(results, methods, order, against, fmt, out)
         else:
-            _table(results, methods, order, fmt, out, strict, forgetting_over, ft_basis)
+            _table(results, methods, order, fmt, out, strict, forgetting_measure, ft_basis)
     except ReportError as e:
         raise UserError(str(e)) from None
 
 
 def _check_options(mode: tuple[bool, str | None, bool, bool, bool, bool, bool],
-                   forgetting_over: str,
+                   forgetting_measure: str,
                    ft_basis: str, against: str | None, fmt: str, out: Path | None) -> None:
     """One mode (--table, --fig, --learning, --forgetting, --comparisons, --calibrate,
     --claims), and every value valid for it, before any database is opened."""
-    from lrlbench.metrics import FORGETTING_OVER
+    from lrlbench.metrics import FORGETTING_MEASURES
     from lrlbench.report.figures import FIGURES
     from lrlbench.report.tables import FORMATS
     from lrlbench.report.transfer import BASES
@@ -144,9 +145,9 @@ def _check_options(mode: tuple[bool, str | None, bool, bool, bool, bool, bool],
         raise UserError(f"unknown figure {fig!r}; valid: {', '.join(FIGURES)}")
     if fmt not in FORMATS:
         raise UserError(f"unknown format {fmt!r}; valid: {', '.join(FORMATS)}")
-    if forgetting_over not in FORGETTING_OVER:
-        raise UserError(f"unknown --forgetting-over {forgetting_over!r}; valid: "
-                        f"{', '.join(FORGETTING_OVER)}")
+    if forgetting_measure not in FORGETTING_MEASURES:
+        raise UserError(f"unknown --forgetting-measure {forgetting_measure!r}; valid: "
+                        f"{', '.join(FORGETTING_MEASURES)}")
     if ft_basis not in BASES:
         raise UserError(f"unknown --ft-basis {ft_basis!r}; valid: {', '.join(BASES)}")
     if against is not None and not table:
@@ -159,7 +160,8 @@ def _check_options(mode: tuple[bool, str | None, bool, bool, bool, bool, bool],
 
 
 def _check_scope(table: bool, fig: str | None, learning: bool, calibrate: bool, claims: bool,
-                 against: str | None, *, algo: bool, order: bool, strict: bool) -> None:
+                 forgetting: bool, against: str | None, *, algo: bool, order: bool,
+                 strict: bool) -> None:
     """Refuse a selection the chosen mode would silently ignore: the reference runs' reports
     (--learning, --calibrate, --fig learning) read every task of every reference job, the
     claims name their methods themselves, and only Table 1, the figures and the comparisons
@@ -167,6 +169,7 @@ def _check_scope(table: bool, fig: str | None, learning: bool, calibrate: bool, 
     reference = learning or calibrate or fig == "learning"
     mode = ("--learning" if learning else "--calibrate" if calibrate else
             "--fig learning" if fig == "learning" else "--claims" if claims else
+            "--forgetting" if forgetting else
             "--table --against" if table and against is not None else None)
     ignored = [name for name, given, applies in (
         ("--algo", algo, not (reference or claims)),
@@ -198,18 +201,19 @@ def _emit(title: str, headers: Sequence[str], cells: list[list[str]], frame: pd.
     console.print(f"wrote {out} ({len(cells)} row(s))", highlight=False, soft_wrap=True)
 
 
-def _forgetting(results: Results, methods: list[str] | None, order: str | None, fmt: str,
-                out: Path | None) -> None:
+def _forgetting(results: Results, methods: list[str] | None, order: str | None, measure: str,
+                fmt: str, out: Path | None) -> None:
     from lrlbench.report.render import number
-    from lrlbench.report.tables import forgetting_table
+    from lrlbench.report.tables import FORGETTING_NOTES, forgetting_table
 
-    frame = forgetting_table(results, methods, order)
+    frame = forgetting_table(results, methods, order, measure)
     cells = [[str(m), *(number(v) for v in row)] for m, row in zip(
         frame.index, frame.to_numpy(), strict=True)]
-    _emit(f"experiment {results.experiment}: forgetting F_j = p[j, j] − p[K−1, j] per task, "
-          f"mean over complete runs", ("method", *map(str, frame.columns)), cells,
+    _emit(f"experiment {results.experiment}: forgetting F_j per task and its mean, over "
+          f"complete runs", ("method", *map(str, frame.columns)), cells,
           frame.reset_index(names="method"),
-          ["n/a: the task was last in every run (nothing after it to forget by)"], fmt, out)
+          [FORGETTING_NOTES[measure],
+           "n/a: the task was last in every run (nothing after it to forget by)"], fmt, out)
 
 
 def _comparisons(results: Results, methods: list[str] | None, order: str | None,
@@ -274,11 +278,11 @@ def _against(results: Results, methods: list[str] | None, order: str | None, aga
 
 
 def _table(results: Results, methods: list[str] | None, order: str | None, fmt: str,
-           out: Path | None, strict: bool, forgetting_over: str, ft_basis: str) -> None:
+           out: Path | None, strict: bool, forgetting_measure: str, ft_basis: str) -> None:
     from lrlbench.report.tables import method_table, render, rich_table
 
-    t = method_table(results, methods, order, strict=strict, forgetting_over=forgetting_over,
-                     ft_basis=ft_basis)
+    t = method_table(results, methods, order, strict=strict,
+                     forgetting_measure=forgetting_measure, ft_basis=ft_basis)
     if fmt == "rich":
         if out is None:
             console.print(rich_table(t, console.width))

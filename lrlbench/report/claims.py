@@ -17,8 +17,10 @@ and a verdict by a rule fixed before any reference grid existed (docs/results.md
   P − (1 − GOOD)·P_random − GOOD·P_oracle > 0 (its sign is the claim's; random's and
   oracle's runs enter with their own spread), shown on the normalised scale;
 * "robust to the task order": an equivalence test — every pair of orders' P differ by less
-  than `ROBUST` = 0.1 of the random-to-oracle range (each pair's Welch interval inside the
-  margin); "APD is the most robust" holds where APD passes it and the other method fails it;
+  than `ROBUST` = 0.1 of the random-to-oracle range: two one-sided tests at 5 %, i.e. each
+  pair's 90 % Welch interval inside the margin (an intersection-union test, so requiring
+  every pair keeps the level at 5 %); contradicted where a pair's 95 % interval lies wholly
+  outside it; "APD is the most robust" holds where APD passes it and the other fails it;
 * "less stable": a larger *variation* — per already-trained task, the total variation of its
   return over the evaluations from the end of its training on, minus its net change (so a
   steady decline, forgetting, is not counted as instability), per evaluation step, averaged
@@ -47,6 +49,7 @@ from lrlbench.report.render import number
 
 GOOD = 0.6  # normalised P that counts as "does well" (see the module docstring)
 ROBUST = 0.1  # equivalence margin between orders' P, a fraction of the random-to-oracle range
+TOST_CONFIDENCE = 0.90  # two one-sided tests at 5 % each: the 90 % interval inside the margin
 SUPPORTED, CONTRADICTED, UNRESOLVED = "supported", "contradicted", "not resolvable"
 UNTESTABLE, CONTRAST = "not testable here", "contrast (no claim)"
 PAPER_METHODS = ("sac", "l2", "ewc", "agem", "gem", "er", "clos", "apd")  # its lifelong rows
@@ -340,14 +343,16 @@ class _Tester:
     def _order_equivalence(self, method: str, per_order: dict[str, np.ndarray], span: float
                            ) -> Verdict:
         """An equivalence test over orders: every pair of orders' P differ by less than
-        ROBUST × the random-to-oracle range (each pair's Welch interval inside ±margin:
-        supported; one pair's wholly outside: contradicted). The row shows the pair of
-        largest difference, on the normalised scale."""
+        ROBUST × the random-to-oracle range (each pair's 90 % Welch interval inside ±margin,
+        two one-sided tests at 5 %: supported; one pair's 95 % interval wholly outside:
+        contradicted). The row shows the pair of largest difference and its 95 % interval,
+        on the normalised scale."""
         per_order = {o: x[np.isfinite(x)] for o, x in per_order.items()}
         runs = ", ".join(f"{method}/{o} {len(x)}" for o, x in per_order.items())
         claim = (f"10 {method.upper()} is robust to the task order" if method != "sac"
                  else "10 SAC's order effect, beside them")
-        test = f"|P(order a) − P(order b)| / range < {ROBUST:g}, every pair"
+        test = (f"|P(order a) − P(order b)| / range < {ROBUST:g}, every pair (supported: "
+                f"each 90 % interval inside, TOST)")
         problem = None
         if len(per_order) < 2:
             problem = "fewer than two orders"
@@ -361,7 +366,9 @@ class _Tester:
         margin = ROBUST * span
         pairs = {(a, b): metrics.welch_interval((per_order[a], per_order[b]), (1.0, -1.0))
                  for a, b in combinations(per_order, 2)}
-        if all(-margin < lo and hi < margin for _, lo, hi in pairs.values()):
+        tost = [metrics.welch_interval((per_order[a], per_order[b]), (1.0, -1.0),
+                                       confidence=TOST_CONFIDENCE)[1:] for a, b in pairs]
+        if all(-margin < lo and hi < margin for lo, hi in tost):
             verdict = SUPPORTED
         elif any(lo > margin or hi < -margin for _, lo, hi in pairs.values()):
             verdict = CONTRADICTED

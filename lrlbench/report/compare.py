@@ -6,8 +6,8 @@ transcribed from Yang, Yang, Liu, Sun, CoRL 2021) beside the measured P_final, a
 
 `--against DB_URL[:EXPERIMENT]`: a rerun against a reference result set of the same protocol
 (equal config hashes; else a ReportError naming the fields that differ): per method, this
-set's P minus the other's, with a bootstrap percentile interval that resamples each set's
-runs on its own (`metrics.difference_with_ci`), flagged where the interval excludes 0.
+set's P minus the other's, with a Welch t interval (`metrics.welch_interval`: a percentile
+bootstrap is too narrow at three runs a side), flagged where the interval excludes 0.
 """
 
 from __future__ import annotations
@@ -102,10 +102,10 @@ def protocol_differences(a: dict[str, Any], b: dict[str, Any], prefix: str = "")
 
 
 def against_results(mine: Results, other: Results, methods: Sequence[str] | None = None,
-                    order_id: str | None = None, *, reps: int = metrics.BOOTSTRAP_REPS,
-                    seed: int = 0, confidence: float = metrics.CONFIDENCE) -> Comparison:
-    """ΔP per method present in both (mine − other) with its bootstrap interval; a
-    ReportError when the two experiments were run under different protocols."""
+                    order_id: str | None = None, *,
+                    confidence: float = metrics.CONFIDENCE) -> Comparison:
+    """ΔP per method present in both (mine − other) with its Welch interval; a ReportError
+    when the two experiments were run under different protocols."""
     if mine.protocol_hash != other.protocol_hash:
         fields = protocol_differences(mine.protocol, other.protocol) or ["(the hash only)"]
         raise ReportError(f"experiments {mine.experiment!r} and {other.experiment!r} have "
@@ -115,8 +115,8 @@ def against_results(mine: Results, other: Results, methods: Sequence[str] | None
     b = other.select(order_id=order_id).run_performance()
     rows = []
     for method in [m for m in a if m in b]:
-        diff, low, high = metrics.difference_with_ci(a[method], b[method], reps=reps, seed=seed,
-                                                     confidence=confidence)
+        diff, low, high = metrics.welch_interval((a[method], b[method]), (1.0, -1.0),
+                                                 confidence=confidence)
         rows.append({"method": method, "P_this": a[method].mean(), "runs_this": a[method].size,
                      "P_other": b[method].mean(), "runs_other": b[method].size, "diff": diff,
                      "low": low, "high": high, "differs": bool(low > 0 or high < 0)})
@@ -129,9 +129,8 @@ def against_results(mine: Results, other: Results, methods: Sequence[str] | None
               f"[{number(r.low)}, {number(r.high)}]", "yes" if r.differs else ""]
              for r in frame.itertuples()]
     only = sorted(set(a) ^ set(b))
-    notes = [f"ΔP = this P − other P; {confidence:.0%} bootstrap interval, each set's runs "
-             f"resampled on their own ({reps} replicates); 'differs': the interval excludes 0; "
-             f"n/a: fewer than two runs on both sides"]
+    notes = [f"ΔP = this P − other P; {confidence:.0%} Welch interval; 'differs': the "
+             f"interval excludes 0; n/a: fewer than two runs on a side"]
     if only:
         notes.append(f"in one set only: {', '.join(only)}")
     return Comparison(f"experiment {mine.experiment} against {other.experiment} (same protocol "

@@ -9,8 +9,9 @@ mean and std are over runs (std n/a for one run); P_best is each run's best eval
 final returns, its interval resamples runs within each task (stratum = task id; see
 `lrlbench.metrics.iqm_with_ci`), with the same seed for every method so a method's interval does
 not depend on which others are shown. BWT, zero-shot FWT, Continual World's FT (only when the
-experiment has reference runs), forgetting and success are means over runs. The multitask upper
-bound has a single-row p: P and success only.
+experiment has reference runs), forgetting (Chaudhry et al.'s by default; Continual World's
+with `forgetting_measure="cw"`, which adds nothing to BWT) and success are means over runs.
+The multitask upper bound has a single-row p: P and success only.
 """
 
 from __future__ import annotations
@@ -41,8 +42,11 @@ COLUMNS = (("category", "category", 0), ("method", "method", 0), ("P_final", "P 
 P_BEST_NOTE = ("† P best: each run's evaluation point with the highest mean return over the K "
                "tasks, chosen post hoc (as the paper's authors chose checkpoints); optimistic, "
                "not a held-out selection")
-CW_FORGETTING_NOTE = ("forgetting: mean over all K tasks, the last counting 0 "
-                      "(Continual World's convention)")
+FORGETTING_NOTES = {
+    "max": "forgetting: max_{j≤l<K−1} p[l, j] − p[K−1, j], the drop from a task's best once "
+           "trained, mean over the K−1 earlier tasks (Chaudhry et al. 2018)",
+    "cw": "forgetting: p[j, j] − p[K−1, j], mean over all K tasks, the last counting 0 "
+          "(Continual World)"}
 
 
 @dataclass(frozen=True)
@@ -74,7 +78,7 @@ class MethodTable:
 
 def method_table(results: Results, methods: Sequence[str] | None = None,
                  order_id: str | None = None, *, reps: int = metrics.BOOTSTRAP_REPS,
-                 seed: int = 0, strict: bool = False, forgetting_over: str = "earlier",
+                 seed: int = 0, strict: bool = False, forgetting_measure: str = "max",
                  ft_basis: str = DEFAULT_BASIS) -> MethodTable:
     """Table 1 over the complete jobs of `methods` and `order_id` (all if None); a ReportError
     if there are none, or (strict) if they were computed by mixed code or setups."""
@@ -83,8 +87,7 @@ def method_table(results: Results, methods: Sequence[str] | None = None,
     provenance = complete.provenance_note(strict=strict)
     finals = complete.finals()
     order, jobs = complete.methods(), complete.jobs
-    run = metrics.run_metrics(finals.p, finals.success, finals.initial,
-                              forgetting_over=forgetting_over)
+    run = metrics.run_metrics(finals.p, finals.initial, forgetting_measure=forgetting_measure)
     last, last_success = complete.final_rows(finals)
     best = metrics.best_performance(complete.evaluation_points(finals))
     owner = jobs.method.to_numpy()
@@ -115,19 +118,19 @@ def method_table(results: Results, methods: Sequence[str] | None = None,
     ft_note = (f"FT (CW): Continual World's forward transfer on {ft_basis}-normalised curves "
                f"against the reference runs" if has_ft else None)
     caveats = tuple(n for n in (P_BEST_NOTE, ft_note, transfer.note,
-                                CW_FORGETTING_NOTE if forgetting_over == "all" else None) if n)
+                                FORGETTING_NOTES[forgetting_measure]) if n)
     return MethodTable(results.experiment, finals.p.shape[-1], frame,
                        selected.exclusion_note(partial=False), provenance, caveats, has_ft)
 
 
 def forgetting_table(results: Results, methods: Sequence[str] | None = None,
-                     order_id: str | None = None) -> pd.DataFrame:
-    """Per method (rows) and task id (columns): F_j = p[j, j] − p[K−1, j] averaged over the
-    complete runs; NaN where a task was always last (nothing after it to forget by) and for
-    the multitask upper bound (one row, nothing forgotten by construction)."""
+                     order_id: str | None = None, measure: str = "max") -> pd.DataFrame:
+    """Per method (rows) and task id (columns): the `measure`'s F_j averaged over the complete
+    runs, and the mean Table 1 shows; NaN where a task was always last (nothing after it to
+    forget by) and for the multitask upper bound (one row, nothing forgotten by construction)."""
     complete = results.select(methods, order_id).complete()
     finals = complete.finals()
-    forgot = metrics.forgetting(finals.p)  # (runs, K−1), by position
+    forgot = metrics.forgetting(finals.p, measure)  # (runs, K−1), by position
     k = finals.p.shape[-1]
     padded = np.concatenate([forgot, np.full((len(forgot), 1), np.nan)], axis=1)
     frame = pd.DataFrame({"method": np.repeat(complete.jobs.method.to_numpy(), k),
@@ -136,8 +139,9 @@ def forgetting_table(results: Results, methods: Sequence[str] | None = None,
     tasks = list(dict.fromkeys(t for o in complete.orders() for t in complete.order_tasks(o)))
     wide = frame.groupby(["method", "task"], sort=False).F.mean().unstack("task")
     kept = [m for m in complete.methods() if m in wide.index]
-    return wide.reindex(index=kept, columns=tasks).assign(
-        mean=frame.groupby("method").F.mean().reindex(kept))
+    mean = pd.Series(metrics.mean_forgetting(finals.p, measure),
+                     index=complete.jobs.method.to_numpy()).groupby(level=0).mean()
+    return wide.reindex(index=kept, columns=tasks).assign(mean=mean.reindex(kept))
 
 
 COST_COLUMNS = ("drift_kl", "memory_mib", "wall_h", "steps_per_s", "rss_gib")
