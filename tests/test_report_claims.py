@@ -298,3 +298,8 @@ def test_cli_json_and_one_line_errors(url: str) -> None:
                                "reference-only"])
     assert isinstance(none.exception, UserError)
     assert "no lifelong runs" in str(none.exception)
+    table = runner.invoke(cli, ["report", "--table", "--db", url, "--experiment",
+                                "reference-only"])
+    assert isinstance(table.exception, UserError)
+    assert str(table.exception) == ("experiment 'reference-only' has only reference runs; read "
+                                    "them with --learning, --calibrate or --fig learning")

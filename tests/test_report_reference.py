@@ -323,11 +323,13 @@ def test_export_missing_extra_names_the_install(url: str, tmp_path: Path,
 # -- calibration ---------------------------------------------------------------------------------
 
 def reference_run(store: Store, exp: int, task: str, seed: int, returns: Sequence[float],
-                  std: float) -> None:
-    """A done reference run evaluated every S/4 steps (returns at 0, 25, 50, 75, 100)."""
-    store.add_jobs(exp, [JobSpec("reference", task, (task,), seed)])
+                  std: float, method: str = "reference") -> None:
+    """A done reference run evaluated every S/4 steps (returns at 0, 25, 50, 75, 100); a
+    random run of one task: its initial and final evaluations (two returns)."""
+    store.add_jobs(exp, [JobSpec(method, task, (task,), seed)])
     job = store.claim_job(exp, "w", 60.0)
-    kinds = ["initial", "periodic", "periodic", "periodic", "final"]
+    kinds = ["initial", "periodic", "periodic", "periodic", "final"][-len(returns):]
+    kinds[0] = "initial"
     rows = [EvalRow(kind, -1 if kind == "initial" else 0, 0, task, n * S // 4, float(r), std,
                     float(r >= 900), 10) for n, (kind, r) in enumerate(zip(kinds, returns,
                                                                              strict=True))]
@@ -366,6 +368,18 @@ def test_calibrate_picks_the_fastest_tasks_their_budget_and_the_final_episodes(
     result = run_cli("--calibrate", "--calibrate-tasks", "2", "--db", url, "--format", "md")
     assert result.exit_code == 0, result.output
     assert "protocol: tasks T0, T1, steps_per_task 75, n_final_episodes 16" in result.stdout
+    assert "--calibrate-tasks must be ≥ 1, got 0" in user_error(
+        run_cli("--calibrate", "--calibrate-tasks", "0", "--db", url))
+    # Random runs of T0 only (they cover their order's tasks): T0's random reference is
+    # theirs (100), T1's and T2's still the reference runs' initial evaluation (0).
+    store = Store(url)
+    for seed in range(3):
+        reference_run(store, exp, "T0", seed, [0, 100], std=50.0, method="random")
+    store.close()
+    c = calibrate(load_results(url, "cal"), n_tasks=2)
+    assert dict(zip(c.frame.task, c.frame.low, strict=True)) == {"T0": 100, "T1": 0, "T2": 0}
+    assert c.span == 900 and c.n_final_episodes == 20  # (200 / (0.05 · 900))² = 19.8
+    assert c.low_basis.endswith("initial evaluation on T1, T2, which no random run has")
 
 
 def test_calibrate_without_reference_runs_is_one_line(url: str) -> None:

@@ -54,8 +54,9 @@ def report(
     calibrate_tasks: Annotated[int, typer.Option(
         "--calibrate-tasks", help="Tasks of the calibrated protocol.")] = 3,
     threshold: Annotated[float, typer.Option(
-        "--threshold", help="Return that counts as learned (--learning, --fig learning); "
-        "the score unit of --comparisons and --fig profiles.")] = 900.0,
+        "--threshold", help="Return that counts as learned (--learning, --calibrate, "
+        "--claims, --fig learning); the score unit of --comparisons and --fig profiles.")]
+    = 900.0,
     forgetting_measure: Annotated[str, typer.Option(
         "--forgetting-measure", help="'max': max over l in [j, K−1) of p(l, j) − p(K−1, j), "
         "mean over the K−1 earlier tasks (Chaudhry et al.); 'cw': p(j, j) − p(K−1, j), mean "
@@ -83,7 +84,8 @@ def report(
         "--strict", help="Refuse (exit 2) to aggregate jobs computed by more than one code "
         "revision, a dirty tree, or on different machines, devices or precisions.")] = False,
 ) -> None:
-    """Table 1 or one figure of an experiment; works on partial results."""
+    """Table 1 (alone or beside another), one figure, or one of the other reports of an
+    experiment (see the modes above); works on partial results."""
     from lrlbench.report.figures import check_path
     from lrlbench.report.frames import ReportError, load_results
 

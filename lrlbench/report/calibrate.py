@@ -29,8 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from lrlbench.report.frames import ReportError, Results
-from lrlbench.report.learning import THRESHOLD, reference_curves
+from lrlbench.report.frames import THRESHOLD, ReportError, Results
+from lrlbench.report.learning import reference_curves
 
 SE_FRACTION = 0.05
 STD_QUANTILE = 0.9
@@ -88,13 +88,23 @@ HEADERS = ("task", "seeds", "budget", "random", "best", "std p90")
 
 def calibrate(results: Results, *, n_tasks: int = 3, threshold: float = THRESHOLD,
               min_seeds: int = 3, se_fraction: float = SE_FRACTION) -> Calibration:
-    """A ReportError when fewer than `n_tasks` tasks are learned on `min_seeds` seeds."""
+    """A ReportError when fewer than `n_tasks` tasks are learned on `min_seeds` seeds. The
+    random reference of a task no random run has (random runs cover their order's tasks, the
+    reference runs every task) is the reference runs' initial evaluation of it."""
+    if n_tasks < 1:
+        raise ReportError(f"--calibrate-tasks must be ≥ 1, got {n_tasks}")
     refs, ev = reference_curves(results)
-    low = results.random_returns()
-    basis = "the random runs' final return"
-    if low is None:
-        low = ev[ev.kind == "initial"].groupby("task").mean_return.mean()
+    initial = ev[ev.kind == "initial"].groupby("task").mean_return.mean()
+    random = results.random_returns()
+    if random is None:
+        low = initial
         basis = "the reference runs' initial evaluation (no random runs in the experiment)"
+    else:
+        low = random.combine_first(initial)
+        uncovered = [t for t in initial.index if t not in random.index]
+        basis = "the random runs' final return" + (
+            f"; the reference runs' initial evaluation on {', '.join(uncovered)}, which no "
+            f"random run has" if uncovered else "")
     rows = []
     for task, group in ev.groupby("task", sort=False):
         curves = group.pivot_table(index="job_id", columns="x", values="mean_return")

@@ -43,8 +43,7 @@ import numpy as np
 import pandas as pd
 
 from lrlbench import metrics
-from lrlbench.report.frames import MULTITASK, REFERENCE_RUN, ReportError, Results
-from lrlbench.report.learning import THRESHOLD
+from lrlbench.report.frames import MULTITASK, REFERENCE_RUN, THRESHOLD, ReportError, Results
 from lrlbench.report.render import number
 
 GOOD = 0.6  # normalised P that counts as "does well" (see the module docstring)

@@ -23,7 +23,7 @@ from matplotlib.figure import Figure
 
 from lrlbench import metrics
 from lrlbench.report.figures import add_note, colours
-from lrlbench.report.frames import ReportError, Results
+from lrlbench.report.frames import THRESHOLD, ReportError, Results
 from lrlbench.report.render import number
 
 HEADERS = ("statistic", "X", "Y", "estimate [95 % CI]", "runs X", "runs Y")
@@ -84,7 +84,7 @@ def score_matrices(results: Results, methods: Sequence[str] | None, order_id: st
 
 
 def comparisons_table(results: Results, methods: Sequence[str] | None = None,
-                      order_id: str | None = None, *, threshold: float = 900.0,
+                      order_id: str | None = None, *, threshold: float = THRESHOLD,
                       reps: int = metrics.BOOTSTRAP_REPS, seed: int = 0,
                       strict: bool = False) -> Comparisons:
     """Optimality gap per method and P(X > Y) per pair (X before Y in registry order), each
@@ -141,7 +141,7 @@ def profile_with_ci(scores: np.ndarray, taus: np.ndarray, *, reps: int = metrics
 
 def figure_profiles(results: Results, methods: Sequence[str] | None = None,
                     order_id: str | None = None, *, strict: bool = False,
-                    threshold: float = 900.0) -> Figure:
+                    threshold: float = THRESHOLD) -> Figure:
     """Performance profiles: per method, the fraction of (run, task) scores above τ, with a
     95 % stratified-bootstrap band; τ = 1 (a learned task) dotted."""
     scores = score_matrices(results, methods, order_id, threshold, strict=strict)

@@ -41,7 +41,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 from matplotlib.ticker import FuncFormatter
 
-from lrlbench.report.frames import MULTITASK, REFERENCES, ReportError, Results
+from lrlbench.report.frames import MULTITASK, REFERENCES, THRESHOLD, ReportError, Results
 
 FIGURES = ("2", "3", "4", "matrix", "learning", "drift", "profiles")  # the CLI's --fig
 SUFFIXES = (".png", ".svg", ".pdf")
@@ -345,7 +345,7 @@ def _annotate(ax: Axes, mean: np.ndarray, vmin: float, vmax: float) -> None:
 
 
 def figure(name: str, results: Results, methods: Sequence[str] | None = None,
-           order_id: str | None = None, *, strict: bool = False, threshold: float = 900.0
+           order_id: str | None = None, *, strict: bool = False, threshold: float = THRESHOLD
            ) -> Figure:
     """The figure the CLI's `--fig NAME` draws. `order_id` restricts Figs. 2 and 4 to one order
     and chooses the order of Fig. 3 and the matrix (default: the experiment's first). Under it,

@@ -35,6 +35,7 @@ from lrlbench.db.results import Curves, Finals, ResultJob, read_results
 REFERENCES = ("oracle", "random")  # the upper and lower references of Fig. 2
 UNREGISTERED = "other"  # the category of a method this lrlbench no longer registers
 REFERENCE_RUN, MULTITASK = "reference", "multitask"  # the runner's special jobs
+THRESHOLD = 900.0  # the paper's "solved" return: what counts as learned
 SPECIAL = {MULTITASK: "upper bound", REFERENCE_RUN: "reference run"}  # their categories
 
 
@@ -84,9 +85,13 @@ class Results:
                                   f"{self.experiment!r}; orders: {', '.join(orders)}")
             keep &= self.jobs.order_id == order_id
         jobs = self.jobs[keep]
+        if jobs.empty and not methods and order_id is None:
+            raise ReportError(f"experiment {self.experiment!r} has only reference runs; read "
+                              f"them with --learning, --calibrate or --fig learning")
         if jobs.empty:  # both exist, never together
-            raise ReportError(f"no jobs of {', '.join(methods or [])} with order {order_id!r} "
-                              f"in experiment {self.experiment!r}")
+            which = f"of {', '.join(methods)} " if methods else "but reference runs "
+            raise ReportError(f"no jobs {which}with order {order_id!r} in experiment "
+                              f"{self.experiment!r}")
         return replace(self, jobs=jobs)
 
     def only(self, job_ids: np.ndarray) -> Results:

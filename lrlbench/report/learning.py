@@ -20,10 +20,8 @@ from matplotlib.ticker import FuncFormatter
 
 from lrlbench import metrics
 from lrlbench.report.figures import add_note, format_steps, grid
-from lrlbench.report.frames import ReportError, Results
+from lrlbench.report.frames import THRESHOLD, ReportError, Results
 from lrlbench.report.render import number
-
-THRESHOLD = 900.0  # the paper's "solved" return
 
 
 @dataclass(frozen=True)

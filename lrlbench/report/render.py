@@ -121,6 +121,6 @@ def tex(text: str) -> str:
     return "".join(_TEX.get(c, c) for c in text)
 
 
-def number(x: float, digits: int = 2) -> str:
+def number(x: float | None, digits: int = 2) -> str:
     """A displayed number; 'n/a' where undefined."""
     return "n/a" if x is None or math.isnan(x) else f"{x:.{digits}f}"

@@ -26,7 +26,7 @@ import pandas as pd
 from rich.table import Table
 
 from lrlbench import metrics
-from lrlbench.report.frames import MULTITASK, Results
+from lrlbench.report.frames import MULTITASK, REFERENCE_RUN, Results
 from lrlbench.report.render import Column, fitted, tex
 from lrlbench.report.transfer import DEFAULT_BASIS, forward_transfer
 
@@ -114,7 +114,7 @@ def method_table(results: Results, methods: Sequence[str] | None = None,
     frame = (frame.assign(rank=frame.category.map(rank))
              .sort_values(["rank", "P_final"], ascending=[True, False], kind="stable")
              .drop(columns="rank").reset_index(drop=True))
-    has_ft = "reference" in set(results.jobs.method)
+    has_ft = REFERENCE_RUN in set(results.jobs.method)
     ft_note = (f"FT (CW): Continual World's forward transfer on {ft_basis}-normalised curves "
                f"against the reference runs" if has_ft else None)
     caveats = tuple(n for n in (P_BEST_NOTE, ft_note, transfer.note,
