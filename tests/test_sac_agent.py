@@ -199,6 +199,23 @@ def test_checkpoint_survives_safe_loading_and_refuses_another_config(tmp_path: P
         other.load_state_dict(state)
 
 
+def test_checkpoint_refuses_a_method_whose_settings_changed(tmp_path: Path) -> None:
+    """A method's defaults are not in the protocol's hash (only a user's options are): a
+    checkpoint records every setting, and an lrlbench whose EWC defaults differ refuses it."""
+    from lrlbench.methods import registry
+
+    def ewc_agent(options: dict[str, Any] | None) -> SACAgent:
+        return SACAgent(OBS, ACT, TASKS, TINY, 0, method=registry.get("ewc").build(options))
+
+    torch.save(ewc_agent(None).state_dict(), tmp_path / "c.pt")
+    state = torch.load(tmp_path / "c.pt", weights_only=True)
+    with pytest.raises(ValueError, match=r"ewc settings differ .* \['reg_coef'\]"):
+        ewc_agent({"reg_coef": 1.0}).load_state_dict(state)
+    ewc_agent(None).load_state_dict(state)
+    del state["method_config"]  # a checkpoint from before it was recorded
+    ewc_agent({"reg_coef": 1.0}).load_state_dict(state)
+
+
 # --------------------------------------------------------------------------- losses
 def test_td_target_matches_a_hand_computation() -> None:
     config = SACConfig(**{**TINY.to_dict(), "alpha_mode": "fixed", "alpha": 0.3, "gamma": 0.9})

@@ -277,7 +277,9 @@ class APD(Method):
             shared, clusters = trunk.shared(layer), trunk.clusters(layer)
             taus = [trunk.taus(t)[layer] for t in tasks]
             full = torch.stack([shared[t] + tau for t, tau in zip(tasks, taus, strict=True)])
-            assign = kmeans(full.flatten(1), k, self.config.kmeans_iterations, generator)
+            # On the CPU: CUDA's index_add_ sums in no fixed order, and the clusters decide
+            # which weights every later task shares (the same numbers as before on the CPU).
+            assign = kmeans(full.flatten(1).cpu(), k, self.config.kmeans_iterations, generator)
             for group in assign.unique().tolist():
                 members = torch.nonzero(assign == group).flatten().tolist()
                 block = full[members]
@@ -290,7 +292,7 @@ class APD(Method):
                 for row, j in enumerate(members):
                     taus[j].copy_(block[row] * keep)
                     shared[tasks[j]] = tilde
-            clusters[tasks] = assign.to(clusters.dtype)
+            clusters[tasks] = assign.to(clusters.device, clusters.dtype)
 
     def _enforce_cap(self, task: int) -> None:
         """Prune ``task``'s τ to its largest entries if the cap would otherwise be exceeded."""

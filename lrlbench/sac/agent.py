@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
+import json
 import math
 import random
 from collections.abc import Sequence
@@ -349,7 +351,15 @@ class SACAgent:
             "numpy_rng": self.np_rng.bit_generator.state,
             "python_rng": {"version": version, "internal": list(internal), "gauss": gauss_next},
             "method": self.method.state_dict(),
+            "method_config": self._method_config(),
         }
+
+    def _method_config(self) -> dict[str, Any]:
+        """The method's settings as JSON values: its defaults are not in the protocol's hash
+        (only the options a user set are), so a checkpoint records them all."""
+        config = getattr(self.method, "config", None)  # a Method subclass may keep none
+        return (json.loads(json.dumps(dataclasses.asdict(config)))
+                if dataclasses.is_dataclass(config) else {})
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a ``state_dict`` into an agent built with the same shapes and config."""
@@ -364,6 +374,14 @@ class SACAgent:
         if ours != theirs:
             diff = sorted(k for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k))
             raise ValueError(f"checkpoint config differs from the agent's in {diff}")
+        ours = self._method_config()
+        theirs = state.get("method_config", ours)  # none in checkpoints of lrlbench before it
+        if ours != theirs:
+            diff = sorted(k for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k))
+            raise ValueError(f"checkpoint's {self.method.name} settings differ from this "
+                             f"lrlbench's in {diff} (changed defaults?); resume with the "
+                             f"lrlbench that started the job, or delete the checkpoint to "
+                             f"restart it")
 
         self.actor.load_state_dict(state["actor"])
         self.actor_optimizer.load_state_dict(state["actor_optimizer"])
