@@ -709,3 +709,11 @@ def test_postgres_leases_use_the_database_clock(postgres_url: str) -> None:
     assert again is not None and again.attempt == 2
     assert not a.heartbeat(job.id, job.attempt, task_index=0, step=1, steps_per_s=1.0,
                            lease_seconds=1.0)
+
+
+def test_a_driver_error_is_shown_as_its_first_line_or_its_type() -> None:
+    """What a worker prints when the database goes away: never an IndexError of its own."""
+    from lrlbench.db import one_line
+
+    assert one_line(OSError("disk I/O error\nDETAIL: more")) == "disk I/O error"
+    assert one_line(sqlite3.OperationalError("  \n")) == "OperationalError"

@@ -10,7 +10,7 @@ reader of what jobs computed (latest row wins, a job's provenance). `Store` (`st
 thin facade a process holds; `open_store` opens one for the command line.
 """
 
-from lrlbench.db.connection import Fingerprint
+from lrlbench.db.connection import Fingerprint, one_line
 from lrlbench.db.errors import (
     ConfigMismatchError,
     DatabaseError,
@@ -49,5 +49,6 @@ __all__ = [
     "StoredEvaluation",
     "TrainRow",
     "UnknownExperimentError",
+    "one_line",
     "open_store",
 ]

@@ -207,7 +207,7 @@ class Database:
         except sa_exc.DBAPIError as e:
             if self.path is None and isinstance(e, sa_exc.OperationalError):
                 return  # a server briefly unreachable; the lease and fencing cover it
-            raise StoreLostError(f"{where} cannot be read any more ({_one_line(e.orig)})"
+            raise StoreLostError(f"{where} cannot be read any more ({one_line(e.orig)})"
                                  ) from None
         if found != pinned.database_id:
             raise StoreLostError(f"{where} is no longer the database the experiment started in "
@@ -222,7 +222,7 @@ class Database:
             with self.read_only_connection() as conn:
                 problems = [r[0] for r in conn.exec_driver_sql("PRAGMA quick_check(3)")]
         except sa_exc.DBAPIError as e:
-            problems = [_one_line(e.orig)]
+            problems = [one_line(e.orig)]
         if problems != ["ok"]:
             first = " ".join(problems[0].replace("*** in database main ***", "").split())
             raise DatabaseError(f"{self.display_url} is damaged ({first}); restore it "
@@ -267,7 +267,7 @@ class Database:
                 value = version_text(conn)
                 marker = conn.scalar(select(Meta.value).where(Meta.key == MARKER[0]))
         except sa_exc.DBAPIError as e:
-            raise DatabaseError(f"{url}: {what} ({_one_line(e.orig)})") from None
+            raise DatabaseError(f"{url}: {what} ({one_line(e.orig)})") from None
         self.marked = marker == MARKER[1]
         missing = sorted(TABLES - tables)
         if not self.marked and (marker is not None or missing):  # older ones have no marker
@@ -354,7 +354,8 @@ def _check_sqlite_place(url: str, path: Path) -> None:
         raise DatabaseError(f"{url}: {path} is not readable and writable")
 
 
-def _one_line(error: BaseException | Any) -> str:
+def one_line(error: BaseException | Any) -> str:
+    """A driver error's first line (its type's name if it says nothing): what a user sees."""
     lines = str(error).strip().splitlines()
     return lines[0] if lines else type(error).__name__
 

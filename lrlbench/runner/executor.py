@@ -15,7 +15,7 @@ from pathlib import Path
 from rich.console import Console
 from sqlalchemy.exc import DBAPIError
 
-from lrlbench.db import Fingerprint, JobRow, JobState, Store, StoreLostError
+from lrlbench.db import Fingerprint, JobRow, JobState, Store, StoreLostError, one_line
 from lrlbench.runner.display import JobsDisplay
 from lrlbench.runner.drain import DeadlineNotice, Drain
 from lrlbench.runner.experiment import Protocol
@@ -115,7 +115,7 @@ def run_local(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: 
         jobs = store.jobs(experiment_id, methods)
     except DBAPIError as e:
         console.print(f"[red]error: {store.display_url} cannot be read "
-                      f"({str(e.orig).strip().splitlines()[0]})[/]", highlight=False)
+                      f"({one_line(e.orig)})[/]", highlight=False)
         return "store lost"
     return outcome(jobs, interrupted=stop.is_set(), drained=drain.due())
 

@@ -32,6 +32,7 @@ from lrlbench.db import (
     StoreError,
     StoreLostError,
     TrainRow,
+    one_line,
 )
 from lrlbench.envs import FlatEnv
 from lrlbench.runner import checkpoint
@@ -253,7 +254,7 @@ def run_claimed(store: Store, url: str, experiment_id: int, job: ClaimedJob, pro
             return "failed"
     except DBAPIError as e:
         raise StoreLostError(f"{store.display_url} cannot be written "
-                             f"({str(e.orig).strip().splitlines()[0]})") from None
+                             f"({one_line(e.orig)})") from None
     return "done"
 
 
@@ -274,7 +275,7 @@ def worker_main(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir
         _work(url, experiment_id, protocol, Path(checkpoint_dir), stop, poll_s, pinned,
               drain or Drain(), methods)
     except (StoreError, DBAPIError) as e:
-        reason = str(e.orig).strip().splitlines()[0] if isinstance(e, DBAPIError) else str(e)
+        reason = one_line(e.orig) if isinstance(e, DBAPIError) else str(e)
         print(f"lrlbench worker {os.getpid()}: {reason}; stopping", file=sys.stderr)
         sys.exit(STORE_LOST_EXIT)
 
