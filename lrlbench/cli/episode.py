@@ -34,7 +34,7 @@ def render_episode(
     from lrlbench.envs.render import RenderError, render_episode, write_animation
     from lrlbench.runner import checkpoint
     from lrlbench.runner.experiment import ExperimentError, Protocol
-    from lrlbench.runner.loop import greedy, uniform_random
+    from lrlbench.runner.loop import evaluation_policy
     from lrlbench.sac.agent import SACAgent
 
     if out.suffix.lower() not in (".gif", ".mp4"):
@@ -71,10 +71,7 @@ def render_episode(
     agent = SACAgent(FlatEnv.observation_dim, FlatEnv.action_dim, len(row.order), protocol.sac,
                      seed=row.seed, method=protocol.build_method(row.method))
     agent.load_state_dict(state["agent"])
-    # The policy every evaluation of this job used: the task's deterministic head, or uniform
-    # actions for a method that does not train.
-    policy = (greedy(agent, row.order.index(task)) if agent.method.trains
-              else uniform_random(agent.act_dim, seed))
+    policy = evaluation_policy(agent, row.order.index(task), seed)  # what its evaluations ran
     try:
         frames, total, success = render_episode(load_flat(task, seed=seed, suite=suite), policy)
         write_animation(frames, out, fps=1.0 / suite.timing.control_timestep)

@@ -52,13 +52,16 @@ def greedy(agent: SACAgent, task: int) -> Callable[[np.ndarray], np.ndarray]:
     return lambda obs: agent.act(obs, task, deterministic=True)
 
 
+def evaluation_policy(agent: SACAgent, task: int, seed: int) -> Callable[[np.ndarray], np.ndarray]:
+    """What every evaluation of `task` runs: its deterministic head, or uniform random actions
+    (reseeded with `seed`) for a method that does not train (the random reference)."""
+    return greedy(agent, task) if agent.method.trains else uniform_random(agent.act_dim, seed)
+
+
 def evaluate_task(agent: SACAgent, env: FlatEnv, task: int, n_episodes: int,
                   seed: int) -> EvalResult:
-    """One p[i, j]: the task's deterministic head, or uniform random actions for a method that
-    does not train (the random reference), from reseeded starts."""
-    policy = (greedy(agent, task) if agent.method.trains
-              else uniform_random(agent.act_dim, seed))
-    return evaluate(policy, env, n_episodes, seed=seed)
+    """One p[i, j]: `evaluation_policy` from reseeded starts."""
+    return evaluate(evaluation_policy(agent, task, seed), env, n_episodes, seed=seed)
 
 
 @dataclass
@@ -81,7 +84,6 @@ def train_tasks(
     steps: int,
     *,
     start_step: int = 0,
-    on_step: Callable[[TaskProgress], None] | None = None,
     every: int = 0,
     on_every: Callable[[TaskProgress], None] | None = None,
     stop: threading.Event | None = None,
@@ -91,8 +93,7 @@ def train_tasks(
     on its own environment, buffer and critic.
 
     `on_every` runs after every `every`-th step (evaluation, checkpoints) and, once `stop` is
-    set, after every step (so a stop is handled within one step); `on_step` after each step
-    that ended an episode or every 100 steps (progress display). An episode's reset happens
+    set, after every step (so a stop is handled within one step). An episode's reset happens
     lazily at the next step, so a checkpoint taken at an episode boundary (a multiple of the
     episode length) resumes exactly, environment RNG included; which task an episode belongs
     to follows from the step alone.
@@ -127,8 +128,6 @@ def train_tasks(
             if last:
                 progress.losses = losses
         progress.step = step + 1
-        if on_step is not None and (done or progress.step % 100 == 0):
-            on_step(progress)
         if on_every is not None and ((every and progress.step % every == 0)
                                      or (stop is not None and stop.is_set())):
             on_every(progress)
