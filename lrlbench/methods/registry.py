@@ -71,9 +71,10 @@ def _discover() -> None:
 
 
 def available() -> dict[str, MethodInfo]:
-    """Every registered method, in registration order."""
+    """Every registered method, by name: `--algo all`'s job ids and the reports' order must
+    not depend on which method module some caller happened to import first."""
     _discover()
-    return dict(_REGISTRY)
+    return dict(sorted(_REGISTRY.items()))
 
 
 def get(name: str) -> MethodInfo:
