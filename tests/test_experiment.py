@@ -106,6 +106,12 @@ def test_jobs_that_cannot_fit_this_machine_are_refused_before_they_start() -> No
     with pytest.raises(ExperimentError, match=r"1000 worker\(s\) would need about .* fewer "
                                               r"--workers"):
         check_resources(paper_like, n_tasks=10, workers=1000)
+    # the estimate sizes the buffers the agent really allocates: one row per transition
+    from lrlbench.runner.experiment import PROCESS_BYTES, job_memory_bytes
+    from lrlbench.sac.replay import ReplayBuffer
+
+    row = ReplayBuffer(FlatEnv.observation_dim, FlatEnv.action_dim, 1).data.nbytes
+    assert job_memory_bytes(paper_like, 10) == PROCESS_BYTES + 10 * 80_000 * row
 
 
 def test_a_cuda_device_this_machine_lacks_is_refused() -> None:

@@ -260,9 +260,14 @@ PROCESS_BYTES = 600 * 2**20
 def job_memory_bytes(protocol: Protocol, n_tasks: int) -> int:
     """Peak resident memory of one job: the worker itself plus every task's replay buffer as
     far as it fills (`min(capacity, steps_per_task)` rows; untouched pages cost nothing)."""
-    width = 2 * FlatEnv.observation_dim + FlatEnv.action_dim + 2
     rows = min(protocol.sac.buffer_capacity, protocol.steps_per_task)
-    return PROCESS_BYTES + n_tasks * rows * width * 4
+    return PROCESS_BYTES + n_tasks * rows * _replay_row_bytes()
+
+
+def _replay_row_bytes() -> int:
+    """One transition in `sac.replay.ReplayBuffer` (float32 obs, action, next obs, reward,
+    terminated), written out here so that sizing a run does not import torch."""
+    return (2 * FlatEnv.observation_dim + FlatEnv.action_dim + 2) * 4
 
 
 def check_device(device: str) -> None:
@@ -284,8 +289,7 @@ def check_resources(protocol: Protocol, n_tasks: int, workers: int) -> None:
     jobs whose memory would not fit: they would only fail one by one inside the workers."""
     check_device(protocol.sac.device)
     total, available = _memory()
-    width = 2 * FlatEnv.observation_dim + FlatEnv.action_dim + 2
-    buffer = protocol.sac.buffer_capacity * width * 4
+    buffer = protocol.sac.buffer_capacity * _replay_row_bytes()
     if buffer > total:
         raise ExperimentError(f"sac.buffer_capacity = {protocol.sac.buffer_capacity} makes one "
                               f"task's replay buffer {_gib(buffer)}, more than this machine's "
