@@ -2,7 +2,7 @@
 
 Importing this module registers ``lrlbench/DClawTurn-T0-v0`` … ``-T9-v0``; without an import,
 ``gymnasium.make("lrlbench.envs.gym:lrlbench/DClawTurn-T3-v0")`` does it. Episodes end by
-truncation after 40 steps.
+truncation after the suite's `episode_steps` (40 in the shipped suite).
 """
 
 from __future__ import annotations

@@ -27,9 +27,11 @@ class TaskContext:
     """What a hook may look at: the task being trained and the engine that trains it.
 
     Methods use the agent's public surface only: ``agent.actor``, ``agent.buffers[t]``,
-    ``agent.generator``, ``agent.num_tasks``, ``agent.num_updates``, ``agent.autocast()``,
-    ``agent.actor_loss(t, batch)`` (one task) and ``agent.past_actor_loss(tasks, obs)`` (many
-    tasks in one batched pass). One context object is reused and updated in place by the agent.
+    ``agent.config`` (the SAC settings), ``agent.generator`` (torch) and ``agent.np_rng``
+    (numpy), ``agent.num_tasks``, ``agent.num_updates``, ``agent.autocast()``,
+    ``agent.actor_loss(t, batch)`` (one task), ``agent.past_actor_loss(tasks, obs)`` (many
+    tasks in one batched pass) and ``agent.update(t)`` (one SAC update: PackNet's
+    retraining). One context object is reused and updated in place by the agent.
     """
 
     task: int
@@ -117,6 +119,7 @@ class Method:
 
 
 def overridden_hooks(method: Method) -> frozenset[str]:
-    """The per-update hooks that ``method``'s class overrides."""
+    """The hooks of ``HOOKS`` (per update, and the per-step ``exploration_task``) that
+    ``method``'s class overrides."""
     cls = type(method)
     return frozenset(name for name in HOOKS if getattr(cls, name) is not getattr(Method, name))

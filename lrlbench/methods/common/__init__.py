@@ -1,7 +1,7 @@
 """What several methods share, and all a new method needs besides ``lrlbench.sac.hooks`` and
 the registry: option checks (``validate``: rules, ``check_options``, ``MIB``), episodic
 memories and the methods built on them (``memory``: ``EpisodicMemory``,
-``EpisodicMemoryMethod``, ``ReplayMethod``), the merged quadratic penalty of L2 and EWC
+``EpisodicMemoryMethod``, ``ReplayMethod``), the merged quadratic penalty of L2, EWC and MAS
 (``penalty``) and per-layer trunk gradients from forward taps (``trunk``: EWC's Fisher, GEM's
 per-task rows). Every public name is re-exported here, so a method imports this package only.
 """

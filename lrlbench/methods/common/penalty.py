@@ -1,8 +1,8 @@
 """The quadratic penalty of the regularisation methods: (λ/2)·q(θ_trunk), q one merged quadratic.
 
-L2 and EWC keep per-task state (anchors, Fishers) and say how it merges into one quadratic
-Σ_i w_i (θ_i − m_i)² + const; this module evaluates it with a handful of fused kernels,
-caches it until the state changes, and checks the memory cap before the first task.
+L2, EWC and MAS keep per-task state (anchors, Fishers, importances) and say how it merges into
+one quadratic Σ_i w_i (θ_i − m_i)² + const; this module evaluates it with a handful of fused
+kernels, caches it until the state changes, and checks the memory cap before the first task.
 """
 
 from __future__ import annotations
