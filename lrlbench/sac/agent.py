@@ -7,6 +7,7 @@ import copy
 import dataclasses
 import json
 import math
+import os
 import random
 from collections.abc import Sequence
 from typing import Any
@@ -440,4 +441,6 @@ def resolve_device(name: str) -> torch.device:
     if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
         raise RuntimeError(f"SACConfig.device = {name!r} was asked for, but this machine has "
                            f"{torch.cuda.device_count()} CUDA device(s)")
+    if device.type == "cuda":  # cuBLAS reproduces its sums only with a fixed workspace; read
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # at its first use
     return device
