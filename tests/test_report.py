@@ -411,7 +411,6 @@ def test_cli_figure_written_and_reported(url: str, tmp_path: Path) -> None:
      "--order and --strict do not apply to --learning"),
     (["--table", "--against", "paper", "--strict", "--db", "{url}"],
      "--strict does not apply to --table --against"),
-    (["--forgetting", "--strict", "--db", "{url}"], "--strict does not apply to --forgetting"),
     (["--table", "--forgetting-measure", "earlier", "--db", "{url}"],
      "unknown --forgetting-measure 'earlier'; valid: max, cw"),
     (["--fig", "5", "--db", "{url}"], "unknown figure '5'"),
@@ -485,7 +484,8 @@ def test_cli_strict_refuses_mixed_code_in_one_line(two_revisions: str, tmp_path:
     result = run_cli("--table", "--db", two_revisions, "--format", "csv")
     assert result.exit_code == 0 and f"note: {MIXED}" in " ".join(result.stderr.split())
     out = tmp_path / "t.csv"
-    for args in (["--table", "--out", str(out)], ["--fig", "2", "--out", str(tmp_path / "f.png")]):
+    for args in (["--table", "--out", str(out)], ["--fig", "2", "--out", str(tmp_path / "f.png")],
+                 ["--forgetting"]):
         result = run_cli(*args, "--db", two_revisions, "--strict")
         message = user_error(result)
         assert message.startswith("--strict: ") and "aaaaaaaa (4 jobs), bbbbbbbb (1 job)" in message

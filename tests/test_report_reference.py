@@ -148,14 +148,15 @@ def test_table_with_multitask_p_best_and_ft(results) -> None:
 
 
 def test_per_task_forgetting_table(results) -> None:
-    frame = forgetting_table(results)
+    frame, notes = forgetting_table(results)
     assert list(frame.columns) == ["T0", "T1", "mean"]
+    assert notes[-1].startswith("forgetting: max_{j≤l<K−1}")
     assert frame.loc["l2", "T0"] == 50 and np.isnan(frame.loc["l2", "T1"])
     assert frame.loc["sac", "T0"] == pytest.approx((600 + 400 + 390 + 410) / 4)
     assert "multitask" not in frame.index
     # its mean is Table 1's, measure for measure
     for measure in ("max", "cw"):
-        mean = forgetting_table(results, measure=measure)["mean"]
+        mean = forgetting_table(results, measure=measure)[0]["mean"]
         table = method_table(results, forgetting_measure=measure, reps=10).frame
         for method, value in mean.items():
             assert value == pytest.approx(table.forgetting[table.method == method].item())

@@ -91,8 +91,8 @@ def report(
 
     _check_options((table, fig, learning, forgetting, comparisons, calibrate, claims),
                    forgetting_measure, ft_basis, against, fmt, out)
-    _check_scope(table, fig, learning, calibrate, claims, forgetting, against,
-                 algo=bool(algo), order=order is not None, strict=strict)
+    _check_scope(table, fig, learning, calibrate, claims, against, algo=bool(algo),
+                 order=order is not None, strict=strict)
     methods = None if not algo or "all" in algo else list(dict.fromkeys(algo))
     try:
         if fig is not None:
@@ -115,7 +115,7 @@ def report(
         elif claims:
             _claims(results, order, threshold, fmt, out)
         elif forgetting:
-            _forgetting(results, methods, order, forgetting_measure, fmt, out)
+            _forgetting(results, methods, order, forgetting_measure, fmt, out, strict)
         elif comparisons:
             _comparisons(results, methods, order, threshold, fmt, out, strict)
         elif against is not None:
@@ -162,16 +162,14 @@ def _check_options(mode: tuple[bool, str | None, bool, bool, bool, bool, bool],
 
 
 def _check_scope(table: bool, fig: str | None, learning: bool, calibrate: bool, claims: bool,
-                 forgetting: bool, against: str | None, *, algo: bool, order: bool,
-                 strict: bool) -> None:
+                 against: str | None, *, algo: bool, order: bool, strict: bool) -> None:
     """Refuse a selection the chosen mode would silently ignore: the reference runs' reports
     (--learning, --calibrate, --fig learning) read every task of every reference job, the
-    claims name their methods themselves, and only Table 1, the figures and the comparisons
-    check provenance (--strict)."""
+    claims name their methods themselves, and only Table 1, the forgetting table, the figures
+    and the comparisons check provenance (--strict)."""
     reference = learning or calibrate or fig == "learning"
     mode = ("--learning" if learning else "--calibrate" if calibrate else
             "--fig learning" if fig == "learning" else "--claims" if claims else
-            "--forgetting" if forgetting else
             "--table --against" if table and against is not None else None)
     ignored = [name for name, given, applies in (
         ("--algo", algo, not (reference or claims)),
@@ -204,18 +202,18 @@ def _emit(title: str, headers: Sequence[str], cells: list[list[str]], frame: pd.
 
 
 def _forgetting(results: Results, methods: list[str] | None, order: str | None, measure: str,
-                fmt: str, out: Path | None) -> None:
+                fmt: str, out: Path | None, strict: bool) -> None:
     from lrlbench.report.render import number
-    from lrlbench.report.tables import FORGETTING_NOTES, forgetting_table
+    from lrlbench.report.tables import forgetting_table
 
-    frame = forgetting_table(results, methods, order, measure)
+    frame, notes = forgetting_table(results, methods, order, measure, strict=strict)
     cells = [[str(m), *(number(v) for v in row)] for m, row in zip(
         frame.index, frame.to_numpy(), strict=True)]
     _emit(f"experiment {results.experiment}: forgetting F_j per task and its mean, over "
           f"complete runs", ("method", *map(str, frame.columns)), cells,
           frame.reset_index(names="method"),
-          [FORGETTING_NOTES[measure],
-           "n/a: the task was last in every run (nothing after it to forget by)"], fmt, out)
+          [*notes, "n/a: the task was last in every run (nothing after it to forget by)"], fmt,
+          out)
 
 
 def _comparisons(results: Results, methods: list[str] | None, order: str | None,

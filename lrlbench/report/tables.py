@@ -124,11 +124,16 @@ def method_table(results: Results, methods: Sequence[str] | None = None,
 
 
 def forgetting_table(results: Results, methods: Sequence[str] | None = None,
-                     order_id: str | None = None, measure: str = "max") -> pd.DataFrame:
+                     order_id: str | None = None, measure: str = "max", *,
+                     strict: bool = False) -> tuple[pd.DataFrame, list[str]]:
     """Per method (rows) and task id (columns): the `measure`'s F_j averaged over the complete
     runs, and the mean Table 1 shows; NaN where a task was always last (nothing after it to
-    forget by) and for the multitask upper bound (one row, nothing forgotten by construction)."""
-    complete = results.select(methods, order_id).complete()
+    forget by) and for the multitask upper bound (one row, nothing forgotten by construction).
+    With the notes Table 1 prints: the jobs left out, and mixed provenance (strict: refused)."""
+    selected = results.select(methods, order_id)
+    complete = selected.complete()
+    notes = [n for n in (selected.exclusion_note(partial=False),
+                         complete.provenance_note(strict=strict), FORGETTING_NOTES[measure]) if n]
     finals = complete.finals()
     forgot = metrics.forgetting(finals.p, measure)  # (runs, K−1), by position
     k = finals.p.shape[-1]
@@ -141,7 +146,7 @@ def forgetting_table(results: Results, methods: Sequence[str] | None = None,
     kept = [m for m in complete.methods() if m in wide.index]
     mean = pd.Series(metrics.mean_forgetting(finals.p, measure),
                      index=complete.jobs.method.to_numpy()).groupby(level=0).mean()
-    return wide.reindex(index=kept, columns=tasks).assign(mean=mean.reindex(kept))
+    return wide.reindex(index=kept, columns=tasks).assign(mean=mean.reindex(kept)), notes
 
 
 COST_COLUMNS = ("drift_kl", "memory_mib", "wall_h", "steps_per_s", "rss_gib")
