@@ -100,7 +100,7 @@ def test_batched_replay_loss_is_the_mean_of_each_past_tasks_own_actor_loss(name)
         agent.log_alpha[0].fill_(-1.0)
         agent.log_alpha[1].fill_(0.5)
     agent.begin_task(2)
-    past = method.past_tasks(2)  # type: ignore[attr-defined]
+    past = method.past_tasks(agent.context)  # type: ignore[attr-defined]
     assert past == [0, 1]
     obs = method.memory.stacked(past).sample(5, agent.generator)  # type: ignore[attr-defined]
     noise = torch.randn(2, 5, ACT, generator=torch.Generator().manual_seed(0))

@@ -273,6 +273,9 @@ def test_the_authors_gem_and_agem_leave_past_heads_alone(name: str, options: dic
     agent.begin_task(0)
     agent.end_task(0)
     agent.begin_task(1)
+    # They read the full past buffers: no episodic memory is kept, or counted as memory.
+    assert agent.method.memory_bytes() == {}
+    assert agent.method.past_tasks(agent.context) == [0]  # type: ignore[attr-defined]
     for _ in range(5):
         agent.update(1)
         assert agent.actor.heads[0].weight.grad is None

@@ -87,7 +87,7 @@ class AGEM(EpisodicMemoryMethod):
         per task makes its mean over rows the mean of the tasks' losses. Draws the batch and
         the policy noise from the agent's generator.
         """
-        cfg, agent, past = self.config, ctx.agent, self.past_tasks(ctx.task)
+        cfg, agent, past = self.config, ctx.agent, self.past_tasks(ctx)
         per_task = cfg.rows_per_task or -(-cfg.ref_batch_size // len(past))
         if cfg.reference == "buffer":
             obs = torch.stack([agent.buffers[k].sample(per_task, agent.generator).obs
@@ -102,7 +102,7 @@ class AGEM(EpisodicMemoryMethod):
         return torch.autograd.grad(loss, params, allow_unused=True)
 
     def transform_grads(self, params: list[Tensor], ctx: TaskContext) -> None:
-        past = self.past_tasks(ctx.task)
+        past = self.past_tasks(ctx)
         if not past:
             return
         ref = self.reference_gradient(params, ctx)
@@ -126,6 +126,9 @@ class AGEM(EpisodicMemoryMethod):
         if ref_only:
             for i, grad in zip(self._ref_only, torch._foreach_mul(ref_only, scale), strict=True):
                 params[i].grad = grad
+
+    def keeps_memory(self) -> bool:
+        return self.config.reference == "memory"
 
     def memory_changed(self) -> None:
         self._layout_key = None

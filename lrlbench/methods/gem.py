@@ -140,6 +140,9 @@ class GEM(EpisodicMemoryMethod):
             )
         return self._layout
 
+    def keeps_memory(self) -> bool:
+        return self.config.reference == "memory"
+
     def before_task(self, ctx: TaskContext) -> None:
         if ctx.agent.config.single_head:
             raise ValueError("gem does not support sac.single_head=true: its dual keeps each "
@@ -164,7 +167,7 @@ class GEM(EpisodicMemoryMethod):
         """
         agent = ctx.agent
         layout = self._trunk_layout(agent.actor)
-        past = self.past_tasks(ctx.task)
+        past = self.past_tasks(ctx)
         batches = [self._batch(k, ctx) for k in past]
         rows = [len(b.obs) for b in batches]
         entropy = self.config.reference_entropy
@@ -201,7 +204,7 @@ class GEM(EpisodicMemoryMethod):
         return PastGradients(past, trunk, [[next(head_grads) for _ in h] for h in heads])
 
     def transform_grads(self, params: list[Tensor], ctx: TaskContext) -> None:
-        if not self.past_tasks(ctx.task):
+        if not self.past_tasks(ctx):
             return
         past = self.past_gradients(ctx)
         layout = self._trunk_layout(ctx.agent.actor)

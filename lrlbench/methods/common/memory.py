@@ -145,16 +145,24 @@ class EpisodicMemoryMethod(Method):
         super().__init__(config)
         self.memory = EpisodicMemory(config.memory_per_task, cap_bytes(config.memory_cap_mb))
 
-    def past_tasks(self, task: int) -> list[int]:
-        """Tasks with a memory other than ``task``, in the order they ended."""
-        return [k for k in self.memory.tasks if k != task]
+    def keeps_memory(self) -> bool:
+        """Whether this configuration reads episodic memories. The paper authors' variants
+        read the full replay buffers instead and keep none: nothing is stored (no draws from
+        the generator) and nothing is counted in ``memory_bytes``."""
+        return True
+
+    def past_tasks(self, ctx: TaskContext) -> list[int]:
+        """The tasks trained before the current one, in the order they ended."""
+        ended = self.memory.tasks if self.keeps_memory() else ctx.seen_tasks
+        return [k for k in ended if k != ctx.task]
 
     def memory_changed(self) -> None:
         """Called after the memories were filled or restored."""
 
     def after_task(self, ctx: TaskContext) -> None:
-        self.memory.store(ctx.task, ctx.agent.buffers[ctx.task], ctx.agent.generator)
-        self.memory_changed()
+        if self.keeps_memory():
+            self.memory.store(ctx.task, ctx.agent.buffers[ctx.task], ctx.agent.generator)
+            self.memory_changed()
 
     def memory_bytes(self) -> dict[int, int]:
         return self.memory.nbytes()
@@ -198,9 +206,8 @@ class ReplayMethod(EpisodicMemoryMethod):
 
     config: ReplayConfig
 
-    def after_task(self, ctx: TaskContext) -> None:
-        if self.config.replay == "memory":  # the authors' replay reads the full buffers
-            super().after_task(ctx)
+    def keeps_memory(self) -> bool:
+        return self.config.replay == "memory"  # the authors' replay reads the full buffers
 
     def replay_task(self, ctx: TaskContext) -> int | None:
         """The authors' replayed task: uniform over the seen tasks (current included), from
@@ -219,7 +226,7 @@ class ReplayMethod(EpisodicMemoryMethod):
             agent = ctx.agent
             batch = agent.buffers[task].sample(self.config.replay_batch_size, agent.generator)
             return agent.actor_loss(task, batch, entropy=False)
-        past = self.past_tasks(ctx.task)
+        past = self.past_tasks(ctx)
         if not past:
             return None
         per_task = -(-self.config.replay_batch_size // len(past))
