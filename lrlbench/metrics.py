@@ -72,9 +72,10 @@ def zero_shot_transfer(p: np.ndarray, initial: np.ndarray) -> np.ndarray:
 FORGETTING_MEASURES = ("max", "cw")  # Chaudhry et al.'s (the default), Continual World's
 
 
-def forgetting(p: np.ndarray, measure: str = "cw") -> np.ndarray:
-    """Per earlier task j < K−1, (..., K, K) → (..., K−1), empty for K = 1: "cw",
-    F_j = p[j, j] − p[K−1, j]; "max", F_j = max_{j≤l<K−1} p[l, j] − p[K−1, j] (≥ "cw")."""
+def forgetting(p: np.ndarray, measure: str = "max") -> np.ndarray:
+    """Per earlier task j < K−1, (..., K, K) → (..., K−1), empty for K = 1: "max",
+    F_j = max_{j≤l<K−1} p[l, j] − p[K−1, j]; "cw", F_j = p[j, j] − p[K−1, j] (≤ "max").
+    A NaN anywhere in p[j..K−2, j] makes the "max" F_j NaN (complete runs have none)."""
     k = _check_square(p)
     if measure not in FORGETTING_MEASURES:
         raise ValueError(f"measure must be one of {FORGETTING_MEASURES}, got {measure!r}")

@@ -22,7 +22,8 @@ def test_hand_computed_3x3() -> None:
     assert metrics.backward_transfer(P) == pytest.approx(-10.5)
     # FWT: ((p[0,1] − b1) + (p[1,2] − b2)) / 2 = ((0 + 2) + (2 + 3)) / 2
     assert metrics.zero_shot_transfer(P, B) == pytest.approx(3.5)
-    np.testing.assert_allclose(metrics.forgetting(P), [10 - 3, 20 - 6])
+    np.testing.assert_allclose(metrics.forgetting(P, "cw"), [10 - 3, 20 - 6])
+    np.testing.assert_allclose(metrics.forgetting(P), [10 - 3, 20 - 6])  # none rose later
     assert metrics.mean_forgetting(P) == pytest.approx(10.5)  # no task rose after its own
 
 

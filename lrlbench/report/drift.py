@@ -20,7 +20,8 @@ def figure_drift(results: Results, methods: Sequence[str] | None = None,
     selected = results.select(methods, order_id).complete()
     provenance = selected.provenance_note(strict=strict)
     finals = selected.finals()
-    forgot = metrics.forgetting(finals.p)  # (runs, K−1) by position
+    # From the end of task j's own training, where the KL's reference policy is taken.
+    forgot = metrics.forgetting(finals.p, "cw")  # (runs, K−1) by position
     points: dict[str, list[tuple[float, float]]] = {}
     for n, (method, drift) in enumerate(zip(selected.jobs.method, selected.jobs.drift,
                                             strict=True)):
