@@ -6,6 +6,7 @@ what already held (concurrent runs, a malicious pickle, a checkpoint of another 
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import pickle
@@ -405,3 +406,28 @@ def test_copied_checkpoints_restart_their_job_to_the_uninterrupted_numbers(tmp_p
         expected = final_matrices(reference)
         for key, p in final_matrices(db).items():
             np.testing.assert_array_equal(p, expected[key])
+
+
+@pytest.mark.slow
+def test_resume_refuses_a_checkpoint_of_other_method_settings_in_one_line(tmp_path: Path
+                                                                          ) -> None:
+    """A method's defaults are not in the protocol's hash: a checkpoint made under other
+    defaults is refused before any worker starts, naming the job, and is left in place."""
+    db = tmp_path / "runs.sqlite"
+    interrupt_at(db, 1, tmp_path / "checkpoints", tmp_path)
+    path = checkpoint_of(db, 1)
+    header, payload = path.read_bytes()[len(checkpoint.MAGIC):].split(b"\n", 1)
+    state = torch.load(io.BytesIO(payload), weights_only=True)
+    state["agent"]["method_config"] = {"reg_coef": 1.0}  # as from an lrlbench of other defaults
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    payload = buffer.getvalue()
+    fields = json.loads(header)
+    fields.update(bytes=len(payload), sha256=hashlib.sha256(payload).hexdigest())
+    path.write_bytes(checkpoint.MAGIC + json.dumps(fields).encode() + b"\n" + payload)
+    kept = digest(path)
+    jobs = rows(db, "select id, state, step, checkpoint from jobs order by id")
+    resumed = lrlbench("resume", "--db", str(db), "--workers", "1", cwd=tmp_path)
+    one_line_error(resumed, 2, "job 1 (sac): checkpoint's sac settings differ")
+    assert digest(path) == kept
+    assert rows(db, "select id, state, step, checkpoint from jobs order by id") == jobs

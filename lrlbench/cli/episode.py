@@ -70,7 +70,11 @@ def render_episode(
                         f"is {where} (each job keeps only its latest checkpoint)")
     agent = SACAgent(FlatEnv.observation_dim, FlatEnv.action_dim, len(row.order), protocol.sac,
                      seed=row.seed, method=protocol.build_method(row.method))
-    agent.load_state_dict(state["agent"])
+    try:
+        agent.load_state_dict(state["agent"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise UserError(f"job {job}'s checkpoint {row.checkpoint} does not fit this lrlbench: "
+                        f"{e}") from None
     policy = evaluation_policy(agent, row.order.index(task), seed)  # what its evaluations ran
     try:
         frames, total, success = render_episode(load_flat(task, seed=seed, suite=suite), policy)

@@ -233,6 +233,7 @@ def resume(
     from lrlbench.db import JobState
     from lrlbench.runner.checkpoint import CheckpointError, load
     from lrlbench.runner.experiment import ExperimentError, Protocol
+    from lrlbench.sac.agent import check_method_settings
 
     deadline = _deadline(no_new_jobs_after)
     launch = Launch.check(executor, ray_address, cpus_per_job, workers, checkpoints)
@@ -263,9 +264,13 @@ def resume(
         if job.state in (JobState.PENDING, JobState.RUNNING) and job.checkpoint \
                 and Path(job.checkpoint).exists():
             try:
-                load(Path(job.checkpoint))
+                state = load(Path(job.checkpoint))
+                if isinstance(state.get("agent"), dict):
+                    check_method_settings(protocol.build_method(job.method), state["agent"])
             except CheckpointError as e:
                 raise UserError(str(e)) from None
+            except ValueError as e:
+                raise UserError(f"job {job.id} ({job.method}): {e}") from None
     with launch.connect(url) as cluster:
         _execute(store, url, exp_id, name, protocol, launch, cluster, deadline, methods)
 

@@ -352,15 +352,8 @@ class SACAgent:
             "numpy_rng": self.np_rng.bit_generator.state,
             "python_rng": {"version": version, "internal": list(internal), "gauss": gauss_next},
             "method": self.method.state_dict(),
-            "method_config": self._method_config(),
+            "method_config": method_settings(self.method),
         }
-
-    def _method_config(self) -> dict[str, Any]:
-        """The method's settings as JSON values: its defaults are not in the protocol's hash
-        (only the options a user set are), so a checkpoint records them all."""
-        config = getattr(self.method, "config", None)  # a Method subclass may keep none
-        return (json.loads(json.dumps(dataclasses.asdict(config)))
-                if dataclasses.is_dataclass(config) else {})
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a ``state_dict`` into an agent built with the same shapes and config."""
@@ -375,14 +368,7 @@ class SACAgent:
         if ours != theirs:
             diff = sorted(k for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k))
             raise ValueError(f"checkpoint config differs from the agent's in {diff}")
-        ours = self._method_config()
-        theirs = state.get("method_config", ours)  # none in checkpoints of lrlbench before it
-        if ours != theirs:
-            diff = sorted(k for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k))
-            raise ValueError(f"checkpoint's {self.method.name} settings differ from this "
-                             f"lrlbench's in {diff} (changed defaults?); resume with the "
-                             f"lrlbench that started the job, or delete the checkpoint to "
-                             f"restart it")
+        check_method_settings(self.method, state)
 
         self.actor.load_state_dict(state["actor"])
         self.actor_optimizer.load_state_dict(state["actor_optimizer"])
@@ -409,6 +395,27 @@ class SACAgent:
         # tensors (anchors, Fishers, importances, cloned rows) go back to the agent's device.
         self.method.load_state_dict(to_device(state["method"], self.device))
         self._past = None
+
+
+def method_settings(method: Method) -> dict[str, Any]:
+    """A method's settings as JSON values: its defaults are not in the protocol's hash (only
+    the options a user set are), so a checkpoint records them all."""
+    config = getattr(method, "config", None)  # a Method subclass may keep none
+    return (json.loads(json.dumps(dataclasses.asdict(config)))
+            if dataclasses.is_dataclass(config) else {})
+
+
+def check_method_settings(method: Method, agent_state: dict[str, Any]) -> None:
+    """Refuse (ValueError) a checkpoint's agent state whose method settings differ from
+    ``method``'s; checkpoints of lrlbench before they were recorded carry none and pass."""
+    ours = method_settings(method)
+    theirs = agent_state.get("method_config", ours)
+    if theirs != ours:
+        theirs = theirs if isinstance(theirs, dict) else {}
+        diff = sorted(k for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k))
+        raise ValueError(f"checkpoint's {method.name} settings differ from this lrlbench's in "
+                         f"{diff} (changed defaults?); resume with the lrlbench that started "
+                         f"the job, or delete the checkpoint to restart it")
 
 
 def to_device(state: Any, device: torch.device) -> Any:
