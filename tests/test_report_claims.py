@@ -221,7 +221,8 @@ def test_order_robustness_is_an_equivalence_test(verdicts: list) -> None:
     sac = find(verdicts, "10 SAC", "final")
     _, low, high = metrics.welch_interval((p_final("sac"), SAC_REVERSE[-1].mean()
                                            + 10 * OFFSETS), (1.0, -1.0))
-    assert sac.estimate == pytest.approx(-400 / 2300) and sac.test.endswith("forward − reverse")
+    assert sac.estimate == pytest.approx(-400 / 2300)
+    assert sac.test.endswith("forward − reverse, its 95 % interval")
     assert (sac.low, sac.high) == pytest.approx((low / 2300, high / 2300))
     assert sac.verdict == f"{CONTRAST}: {CONTRADICTED}"
     er = find(verdicts, "10 ER", "final")

@@ -66,7 +66,7 @@ def report(
         "reference runs) or 'success'.")] = "return",
     against: Annotated[str | None, typer.Option(
         "--against", help="With --table: 'paper' (the paper's Table 1 and Spearman's rho) or "
-        "DB_URL[:EXPERIMENT] (P differences with bootstrap CIs; same protocol only).")] = None,
+        "DB_URL[:EXPERIMENT] (P differences with Welch 95 % intervals; same protocol).")] = None,
     experiment: Annotated[str | None, typer.Option(
         "--experiment", help="Experiment name (default: the latest).")] = None,
     algo: Annotated[list[str] | None, typer.Option(
@@ -154,6 +154,9 @@ def _check_options(mode: tuple[bool, str | None, bool, bool, bool, bool, bool],
         raise UserError(f"unknown --ft-basis {ft_basis!r}; valid: {', '.join(BASES)}")
     if against is not None and not table:
         raise UserError("--against applies to --table")
+    if forgetting_measure != "max" and not ((table and against is None) or mode[3]):
+        raise UserError("--forgetting-measure applies to --table (without --against) and "
+                        "--forgetting")
     if fig is not None and fmt != "rich":
         raise UserError("--format applies to tables; a figure's format is --out's suffix "
                         "(.png, .svg, .pdf)")

@@ -9,7 +9,7 @@ the other tables; `figures` draws Figs. 2–4 and the p[i, j] matrices, `drift` 
 against forgetting, `learning` the reference runs' table and curves, `calibrate` the protocol
 they support, `transfer` Continual World's FT, `comparisons` rliable's comparisons and
 performance profiles, `claims` the paper's claims tested, `compare` Table 1 beside the paper's
-or another database's, `export` TensorBoard and MLflow. The metric definitions are
+or another database's, `export` CSV, TensorBoard and MLflow. The metric definitions are
 `lrlbench.metrics`. Nothing is imported here, so `import lrlbench.report.frames` does not pay
 for matplotlib.
 """

@@ -374,8 +374,8 @@ class _Tester:
         else:
             verdict = UNRESOLVED
         (a, b), (d, lo, hi) = max(pairs.items(), key=lambda kv: abs(kv[1][0]))
-        return Verdict(claim, f"{test}; shown: {a} − {b}", "final", d / span, lo / span,
-                       hi / span, ROBUST, runs, verdict)
+        return Verdict(claim, f"{test}; shown: {a} − {b}, its 95 % interval", "final",
+                       d / span, lo / span, hi / span, ROBUST, runs, verdict)
 
     def section7(self) -> list[Verdict]:
         """§7: EWC, GEM and A-GEM perform poorly; memory and expansion methods do well,

@@ -85,6 +85,8 @@ class Results:
                                   f"{self.experiment!r}; orders: {', '.join(orders)}")
             keep &= self.jobs.order_id == order_id
         jobs = self.jobs[keep]
+        if self.jobs.empty:
+            raise ReportError(f"experiment {self.experiment!r} has no jobs")
         if jobs.empty and not methods and order_id is None:
             raise ReportError(f"experiment {self.experiment!r} has only reference runs; read "
                               f"them with --learning, --calibrate or --fig learning")
