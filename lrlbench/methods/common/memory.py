@@ -165,7 +165,7 @@ class EpisodicMemoryMethod(Method):
             self.memory_changed()
 
     def memory_bytes(self) -> dict[int, int]:
-        return self.memory.nbytes()
+        return self.memory.nbytes() if self.keeps_memory() else {}
 
     def state_dict(self) -> dict[str, Any]:
         return {"memory": self.memory.state_dict()}
