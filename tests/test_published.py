@@ -40,6 +40,10 @@ PUBLISHED = [
     pytest.param(RESULTS / "quick.sqlite", "quick", ("sac", "forward", 0),
                  ["run", "--algo", "sac", "--preset", "quick", "--seeds", "1"],
                  id="quick-sac-forward-0"),
+    # made on the AMD EPYC machine (the two above on the Intel one): each kind can check
+    pytest.param(RESULTS / "quick.sqlite", "quick", ("reference", "T1", 0),
+                 ["run", "--algo", "reference", "--preset", "quick", "--seeds", "1",
+                  "--tasks", "T1"], id="quick-reference-T1-0"),
 ]
 
 
