@@ -1,15 +1,15 @@
 """Refactors change no number: today's code reproduces, bit for bit, a smoke run of every method
-and a short `lrlbench train` stored before the engine refactor (`tests/data/reference_smoke.json`,
-made by `tests/data/make_reference.py` at the commit it names). Jobs whose computation was
-changed on purpose since are remade alone, each method with its commit and reason
-(`made_by.remade`): A-GEM and GEM when their past-task losses became one batched pass (issue 13),
-then every method's smoke run when T0, which the smoke preset runs, was enlarged (issue 16).
-The `lrlbench train` curve (T3) is still the pre-refactor one."""
+and a short `lrlbench train` stored by `tests/data/make_reference.py` at the commit each file
+names, on the CPU model that made it: `reference_smoke.json` (Intel, before the engine
+refactor) and `reference_smoke-amd-epyc.json` (AMD, issue 16; every registered method).
+Jobs whose computation was changed on purpose since are remade alone, each method with its
+commit and reason (`made_by.remade`); in the Intel file, A-GEM and GEM when their past-task
+losses became one batched pass (issue 13), then every method's smoke run when T0, which the
+smoke preset runs, was enlarged (issue 16).
+The Intel file's `lrlbench train` curve (T3) is still the pre-refactor one."""
 
 from __future__ import annotations
 
-import json
-import platform
 import sys
 from pathlib import Path
 
@@ -18,16 +18,18 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent / "data"))
 import make_reference
 
-REFERENCE = json.loads((Path(__file__).parent / "data" / "reference_smoke.json").read_text())
+_, MINE = make_reference.for_this_cpu()
+REFERENCE = MINE or make_reference.references()[0][1]  # another CPU's: its tests skip
 
 
 @pytest.fixture(scope="module")
 def today(tmp_path_factory: pytest.TempPathFactory) -> dict:
     made_by = REFERENCE["made_by"]
-    if (platform.machine(), make_reference.cpu_model()) != (made_by["machine"], made_by["cpu"]):
-        pytest.skip(f"the reference was computed on {made_by['cpu']} ({made_by['machine']}); "
+    if MINE is None:
+        pytest.skip(f"no reference was computed on this CPU ({make_reference.cpu_model()}); "
                     "floating point kernels differ between CPU models")
-    return make_reference.make(tmp_path_factory.mktemp("reference"))
+    return make_reference.make(tmp_path_factory.mktemp("reference"),
+                               made_by["run"].split()[1:], made_by["train"].split()[1:])
 
 
 @pytest.mark.slow
@@ -43,8 +45,12 @@ def test_single_task_training_curve_is_unchanged(today: dict) -> None:
     assert today["train"] == REFERENCE["train"]
 
 
-def test_the_reference_covers_every_registered_method() -> None:
+def test_some_reference_covers_every_registered_method() -> None:
     from lrlbench.methods import registry
 
-    assert {j.split("/")[0] for j in REFERENCE["jobs"]} >= set(make_reference.METHODS)
-    assert set(make_reference.METHODS) <= set(registry.available())
+    registered = set(registry.available())
+    covered = [{j.split("/")[0] for j in ref["jobs"]} for _, ref in make_reference.references()]
+    assert all(methods <= registered for methods in covered)
+    assert any(methods == registered for methods in covered), (
+        "remake this CPU's reference with the new method: "
+        "python tests/data/make_reference.py --only METHOD --why 'new method'")

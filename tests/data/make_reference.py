@@ -1,8 +1,11 @@
-"""Write `reference_smoke.json`: every stored number of a smoke run of every method, and of a
-short `lrlbench train`, as computed by the code of the commit this file names.
+"""Write this CPU's `reference_smoke*.json`: every stored number of a smoke run of every
+registered method, and of a short `lrlbench train`, as computed by the code of the commit the
+file names.
 
-Made before the engine refactor (issue 11) and read by `tests/test_reference.py`, which reruns
-the same commands on today's code and requires the same numbers, bit for bit. Rerun it only on
+`tests/test_reference.py` reruns the commands a file records on today's code and requires the
+same numbers, bit for bit, on the CPU model that made it (floating point kernels differ between
+models): `reference_smoke.json` was made on the Intel development machine before the engine
+refactor (issue 11), `reference_smoke-amd-epyc.json` on the AMD one (issue 16). Rerun it only on
 purpose (a change that is meant to change what a run computes), and say so in the changelog;
 `--only` remakes just the named methods' jobs and records, per method, the commit and why:
 
@@ -14,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import re
 import sqlite3
 import subprocess
 import sys
@@ -21,13 +25,38 @@ import tempfile
 from pathlib import Path
 
 from lrlbench.db.provenance import cpu_model
+from lrlbench.methods import registry
 
 HERE = Path(__file__).parent
-METHODS = ["oracle", "random", "sac", "l2", "ewc", "agem", "gem", "er", "clos", "apd"]
-RUN = ["run", *[a for m in METHODS for a in ("--algo", m)], "--preset", "smoke",
-       "--workers", "2", "--experiment", "reference"]
 TRAIN = ["train", "--task", "T3", "--steps", "300", "--eval-every", "100",
          "--eval-episodes", "1", "--random-steps", "100"]
+
+
+def run_command(methods: list[str]) -> list[str]:
+    """The smoke run of `methods`, as `lrlbench` arguments."""
+    return ["run", *[a for m in methods for a in ("--algo", m)], "--preset", "smoke",
+            "--workers", "2", "--experiment", "reference"]
+
+
+def methods_of(reference: dict) -> list[str]:
+    """The methods of the smoke run a reference records, in its command's order."""
+    words = reference["made_by"]["run"].split()
+    return [words[i + 1] for i, word in enumerate(words) if word == "--algo"]
+
+
+def references() -> list[tuple[Path, dict]]:
+    """Every stored reference file and its contents."""
+    return [(p, json.loads(p.read_text())) for p in sorted(HERE.glob("reference_smoke*.json"))]
+
+
+def for_this_cpu() -> tuple[Path, dict | None]:
+    """The reference this machine's CPU made (None: none yet), and the file it lives in."""
+    here = (platform.machine(), cpu_model())
+    for path, ref in references():
+        if (ref["made_by"]["machine"], ref["made_by"]["cpu"]) == here:
+            return path, ref
+    slug = re.sub(r"[^a-z0-9]+", "-", cpu_model().lower()).strip("-")
+    return HERE / f"reference_smoke-{slug}.json", None
 
 
 def lrlbench(*args: str, cwd: Path) -> None:
@@ -63,9 +92,10 @@ def train_curve(folder: Path) -> list[list[str]]:
     return [[line.split(",")[i] for i in keep] for line in lines]
 
 
-def make(work: Path) -> dict:
-    lrlbench(*RUN, "--db", str(work / "runs.sqlite"), cwd=work)
-    lrlbench(*TRAIN, "--out", str(work / "train"), cwd=work)
+def make(work: Path, run: list[str], train: list[str]) -> dict:
+    """The numbers of `lrlbench RUN` and `lrlbench TRAIN`, run in `work`."""
+    lrlbench(*run, "--db", str(work / "runs.sqlite"), cwd=work)
+    lrlbench(*train, "--out", str(work / "train"), cwd=work)
     return {"jobs": stored_numbers(work / "runs.sqlite"), "train": train_curve(work / "train")}
 
 
@@ -78,22 +108,29 @@ def main() -> None:
         parser.error("--only needs --why")
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
                             cwd=HERE).stdout.strip()
+    target, stored = for_this_cpu()
+    if args.only and stored is None:
+        parser.error(f"--only remakes jobs of an existing reference; {target.name} has none")
+    methods = args.only.split(",") if args.only else sorted(registry.available())
+    if stored is not None and args.only:  # its run, and any newly registered method named
+        kept = methods_of(stored)
+        methods = [*kept, *[m for m in methods if m not in kept]]
+    run = run_command(methods)
     with tempfile.TemporaryDirectory() as tmp:
-        numbers = make(Path(tmp))
-    target = HERE / "reference_smoke.json"
-    if args.only:
-        methods = args.only.split(",")
-        stored = json.loads(target.read_text())
+        numbers = make(Path(tmp), run, TRAIN)
+    if stored is not None and args.only:
+        remade = args.only.split(",")
+        stored["made_by"]["run"] = " ".join(["lrlbench", *run])
         for job, values in numbers["jobs"].items():
-            if job.split("/")[0] in methods:
+            if job.split("/")[0] in remade:
                 stored["jobs"][job] = values
-        for method in methods:
+        for method in remade:
             stored["made_by"].setdefault("remade", {})[method] = {"commit": commit,
                                                                   "why": args.why}
         numbers = stored
     else:
         numbers["made_by"] = {"commit": commit, "machine": platform.machine(),
-                              "cpu": cpu_model(), "run": " ".join(["lrlbench", *RUN]),
+                              "cpu": cpu_model(), "run": " ".join(["lrlbench", *run]),
                               "train": " ".join(["lrlbench", *TRAIN])}
     target.write_text(json.dumps(numbers, indent=0) + "\n")
     print(f"wrote {target} from {commit}")
