@@ -109,17 +109,17 @@ def main() -> None:
     commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
                             cwd=HERE).stdout.strip()
     target, stored = for_this_cpu()
-    if args.only and stored is None:
-        parser.error(f"--only remakes jobs of an existing reference; {target.name} has none")
-    methods = args.only.split(",") if args.only else sorted(registry.available())
-    if stored is not None and args.only:  # its run, and any newly registered method named
+    remade = args.only.split(",") if args.only else []
+    if stored is not None and remade:  # its run, and any newly registered method named
         kept = methods_of(stored)
-        methods = [*kept, *[m for m in methods if m not in kept]]
-    run = run_command(methods)
+        run = run_command([*kept, *[m for m in remade if m not in kept]])
+    elif remade:
+        parser.error(f"--only remakes jobs of an existing reference; {target.name} has none")
+    else:
+        run = run_command(sorted(registry.available()))
     with tempfile.TemporaryDirectory() as tmp:
         numbers = make(Path(tmp), run, TRAIN)
-    if stored is not None and args.only:
-        remade = args.only.split(",")
+    if stored is not None and remade:
         stored["made_by"]["run"] = " ".join(["lrlbench", *run])
         for job, values in numbers["jobs"].items():
             if job.split("/")[0] in remade:
