@@ -132,15 +132,16 @@ def test_registry_needs_no_edit_for_a_new_method(tmp_path, monkeypatch):
         "    def __post_init__(self):\n        check_options(self, strength=NON_NEGATIVE)\n"
         "@register('mine', config=MineConfig, category='regularisation')\n"
         "class Mine(Method):\n    '''My method.'''\n")
+    from lrlbench.methods import registry
+
+    # A copy for this test only: the registry later tests see holds no "mine".
+    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
     monkeypatch.setattr(package, "__path__", [*package.__path__, str(extra)])
     info = get("mine")
     assert info.category == "regularisation"
     assert info.build({"strength": 2.0}).config.strength == 2.0
     with pytest.raises(ValueError, match=r"MineConfig\.strength = -1 is invalid"):
         info.build({"strength": -1})
-    from lrlbench.methods import registry
-
-    monkeypatch.delitem(registry._REGISTRY, "mine")
 
 
 def _number_options() -> list[tuple[str, str]]:
