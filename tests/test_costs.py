@@ -34,14 +34,20 @@ def test_the_memory_a_method_keeps_is_stored_with_the_job(finished) -> None:
 
 
 def test_each_past_tasks_policy_drift_is_stored_and_shown(finished) -> None:
-    drift = dict(rows(finished, "select j.method, d.kl from policy_drift d "
-                                "join jobs j on j.id = d.job_id where d.task_index = 0"))
-    assert drift["oracle"] == 0.0 and drift["sac"] > 0
+    drift = {m: (kl, a) for m, kl, a in rows(
+        finished, "select j.method, d.kl, d.action_distance from policy_drift d "
+                  "join jobs j on j.id = d.job_id where d.task_index = 0")}
+    assert drift["oracle"] == (0.0, 0.0) and min(drift["sac"]) > 0
     table = lrlbench("report", "--table", "--format", "csv", "--db", str(finished))
     assert table.returncode == 0, table.stderr
     by_method = {r["method"]: r for r in csv.DictReader(io.StringIO(table.stdout))}
+    assert float(by_method["oracle"]["drift_action"]) == float(by_method["oracle"]["drift_kl"])
     assert float(by_method["oracle"]["drift_kl"]) == 0.0
-    assert float(by_method["sac"]["drift_kl"]) == pytest.approx(drift["sac"])
+    assert float(by_method["sac"]["drift_kl"]) == pytest.approx(drift["sac"][0])
+    assert float(by_method["sac"]["drift_action"]) == pytest.approx(drift["sac"][1])
+    # The bounded action distance is the displayed column; the unbounded KL only in the numbers.
+    shown = lrlbench("report", "--table", "--format", "md", "--db", str(finished)).stdout
+    assert "drift ‖Δa‖" in shown and "drift KL" not in shown and "drift ‖Δa‖: mean" in shown
     assert float(by_method["ewc"]["memory_mib"]) > 0 and float(by_method["sac"]["wall_h"]) > 0
 
 

@@ -35,13 +35,17 @@ FORMATS = ("rich", "md", "csv", "latex", "json")  # the CLI's --format (rich: `r
 COLUMNS = (("category", "category", 0), ("method", "method", 0), ("P_final", "P final", 1),
            ("P_std", "P std", 2), ("P_best", "P best†", 2), ("IQM", "IQM [95 % CI]", 6),
            ("BWT", "BWT", 3), ("FWT_init", "FWT init", 5), ("FT", "FT (CW)", 3),
-           ("forgetting", "forgetting", 3), ("drift_kl", "drift KL", 5),
+           ("forgetting", "forgetting", 3), ("drift_action", "drift ‖Δa‖", 5),
            ("success", "success", 3), ("memory_mib", "memory MiB", 6),
            ("wall_h", "wall h", 7), ("steps_per_s", "steps/s", 7), ("rss_gib", "RSS GiB", 7),
            ("runs", "runs", 4))
 P_BEST_NOTE = ("† P best: each run's evaluation point with the highest mean return over the K "
                "tasks, chosen post hoc (as the paper's authors chose checkpoints); optimistic, "
                "not a held-out selection")
+DRIFT_NOTE = ("drift ‖Δa‖: mean over past tasks j of ‖tanh μ_j(s) − tanh μ_K(s)‖₂ on task j's "
+              "kept states, from the end of its training to the end of the sequence; bounded, "
+              "where the Gaussian KL (drift_kl in csv/json) is unbounded once a policy's σ "
+              "collapses")
 FORGETTING_NOTES = {
     "max": "forgetting: max_{j≤l<K−1} p[l, j] − p[K−1, j], the drop from a task's best once "
            "trained, mean over the K−1 earlier tasks (Chaudhry et al. 2018)",
@@ -117,8 +121,9 @@ def method_table(results: Results, methods: Sequence[str] | None = None,
     has_ft = REFERENCE_RUN in set(results.jobs.method)
     ft_note = (f"FT (CW): Continual World's forward transfer on {ft_basis}-normalised curves "
                f"against the reference runs" if has_ft else None)
+    drift_note = DRIFT_NOTE if frame.drift_action.notna().any() else None
     caveats = tuple(n for n in (P_BEST_NOTE, ft_note, transfer.note,
-                                FORGETTING_NOTES[forgetting_measure]) if n)
+                                FORGETTING_NOTES[forgetting_measure], drift_note) if n)
     return MethodTable(results.experiment, finals.p.shape[-1], frame,
                        selected.exclusion_note(partial=False), provenance, caveats, has_ft)
 
@@ -149,7 +154,7 @@ def forgetting_table(results: Results, methods: Sequence[str] | None = None,
     return wide.reindex(index=kept, columns=tasks).assign(mean=mean.reindex(kept)), notes
 
 
-COST_COLUMNS = ("drift_kl", "memory_mib", "wall_h", "steps_per_s", "rss_gib")
+COST_COLUMNS = ("drift_action", "drift_kl", "memory_mib", "wall_h", "steps_per_s", "rss_gib")
 
 
 def _mean_where_known(jobs: pd.DataFrame, keys: Sequence[str]) -> dict[str, float]:
