@@ -17,6 +17,7 @@ from lrlbench.runner.experiment import (
     build_protocol,
     load_presets,
     parse_sets,
+    settings_of,
 )
 from lrlbench.sac.agent import SACAgent
 
@@ -179,3 +180,24 @@ def test_final_evaluations_may_use_more_episodes_than_the_periodic_ones() -> Non
     with pytest.raises(ExperimentError, match="n_final_episodes must be a positive integer, "
                        "got 0"):
         build_protocol(SUITE, smoke, {"runner": {"n_final_episodes": 0}}, None)
+
+
+def test_settings_from_another_preset_make_the_published_authors_experiment() -> None:
+    """`--preset quick --settings-from paper-code` is the protocol `results/quick-authors.sqlite`
+    was created with by spelling paper-code's tables out as `--set` flags (results/README.md):
+    quick's tasks, steps and 41 final episodes, the authors' SAC and method settings."""
+    import sqlite3
+    from contextlib import closing
+
+    presets = load_presets()
+    chosen = settings_of(presets["quick"], presets["paper-code"])
+    protocol = build_protocol(SUITE, chosen, {"runner": {"lease_seconds": 120.0}}, None)
+    db = ROOT / "results" / "quick-authors.sqlite"
+    with closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as con:
+        (stored,), = con.execute("select config_hash from experiments "
+                                 "where name = 'quick-authors'").fetchall()
+    assert protocol.config_hash() == stored
+    assert (protocol.steps_per_task, protocol.n_eval_episodes) == (65_000, 5)
+    assert protocol.method_options["ewc"] == {"penalty": "authors", "reg_coef": 0.01}
+    smoke = settings_of(presets["smoke"], presets["paper-code"])["sac"]
+    assert smoke["batch_size"] == 32 and smoke["learning_starts"] == 257  # key by key

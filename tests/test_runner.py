@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -223,6 +224,8 @@ def test_sigusr1_lets_the_running_job_finish_and_starts_no_other(tmp_path):
     (["--algo", "sac", "--orders", "4"], "--orders 4 is out of range; the suite has 3"),
     (["--algo", "sac", "--steps-per-task", "0"], "--steps-per-task must be > 0, got 0"),
     (["--algo", "sac", "--preset", "huge"], "unknown preset 'huge'; valid: paper, quick, smoke"),
+    (["--algo", "sac", "--settings-from", "authors"],
+     "unknown --settings-from preset 'authors'; valid: paper, quick, smoke"),
     (["--algo", "sac", "--executor", "slurm"], "unknown executor 'slurm'; valid: local, ray"),
     (["--algo", "sac", "--ray-address", "auto"], "--ray-address needs --executor ray"),
     (["--algo", "sac", "--cpus-per-job", "0"], "--cpus-per-job must be > 0, got 0"),
@@ -324,3 +327,17 @@ def test_local_workers_get_thread_pools_of_their_share(monkeypatch):
     assert queue.get(timeout=60) == {"OMP_NUM_THREADS": "2", "OPENBLAS_NUM_THREADS": "3"}
     proc.join(timeout=30)
     assert "OMP_NUM_THREADS" not in os.environ  # the parent's environment is restored
+
+
+def test_settings_from_takes_another_presets_settings_onto_this_protocol(tmp_path):
+    """`--preset smoke --settings-from paper-code`: smoke's steps and evaluations, the authors'
+    SAC and method settings, stored as the experiment's protocol (drained before any job)."""
+    db = tmp_path / "runs.sqlite"
+    result = lrlbench("run", "--algo", "gem", "--preset", "smoke", "--settings-from",
+                      "paper-code", "--no-new-jobs-after", "0s", "--db", str(db))
+    assert result.returncode == 6, result.stdout + result.stderr
+    (config,), = rows(db, "select config_json from experiments")
+    stored = json.loads(config)
+    assert stored["sac"]["steps_per_task"] == 160 and stored["n_eval_episodes"] == 1
+    assert stored["sac"]["init"] == "xavier" and stored["sac"]["batch_size"] == 32
+    assert stored["method_options"]["gem"]["reference"] == "buffer"

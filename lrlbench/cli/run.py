@@ -125,6 +125,10 @@ def run(
     preset: Annotated[str, typer.Option(help="paper, quick, smoke or paper-code (the "
                                         "authors' code's protocol; tasks/presets.toml).")]
     = "paper",
+    settings_from: Annotated[str | None, typer.Option(
+        help="Another preset whose SAC and method settings replace the preset's, key by key; "
+        "its tasks, steps and evaluations are not taken (e.g. --preset quick "
+        "--settings-from paper-code). --set overrides both.")] = None,
     steps_per_task: Annotated[int | None, typer.Option(help="Override the preset's steps.")]
     = None,
     tasks: Annotated[str | None, typer.Option(help="Restrict to these tasks, e.g. T0,T3.")]
@@ -164,6 +168,7 @@ def run(
         parse_sets,
         resolve_methods,
         resolve_orders,
+        settings_of,
     )
 
     deadline = _deadline(no_new_jobs_after)
@@ -173,8 +178,11 @@ def run(
         check_experiment_name(experiment)
     s = load_suite_or_fail(suite)
     presets = load_presets()
-    if preset not in presets:
-        raise UserError(f"unknown preset {preset!r}; valid: {', '.join(presets)}")
+    for label, name in (("preset", preset), ("--settings-from preset", settings_from)):
+        if name is not None and name not in presets:
+            raise UserError(f"unknown {label} {name!r}; valid: {', '.join(presets)}")
+    chosen = (presets[preset] if settings_from is None
+              else settings_of(presets[preset], presets[settings_from]))
     if seeds <= 0:
         raise UserError(f"--seeds must be > 0, got {seeds}")
     if steps_per_task is not None and steps_per_task <= 0:
@@ -189,8 +197,8 @@ def run(
         if precision is not None:
             sets.setdefault("sac", {})["precision"] = _precision(precision, sets)
         sets.setdefault("runner", {})["lease_seconds"] = lease_seconds
-        protocol = build_protocol(s, presets[preset], sets, steps_per_task)
-        grid = Grid(methods, resolve_orders(s, subset or presets[preset]["tasks"], orders,
+        protocol = build_protocol(s, chosen, sets, steps_per_task)
+        grid = Grid(methods, resolve_orders(s, subset or chosen["tasks"], orders,
                                             explicit), list(range(seeds)))
     except ExperimentError as e:
         raise UserError(str(e)) from None

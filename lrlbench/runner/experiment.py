@@ -136,6 +136,17 @@ def load_presets() -> dict[str, dict[str, Any]]:
     return tomllib.loads(text)
 
 
+def settings_of(preset: dict[str, Any], other: dict[str, Any]) -> dict[str, Any]:
+    """`preset`'s protocol (tasks, steps, evaluations) with `other`'s SAC and method tables
+    over its own, key by key: `run --settings-from`, e.g. the authors' settings on the
+    calibrated protocol, without spelling the other preset out as `--set` flags."""
+    merged = dict(preset)
+    for name, values in other.items():
+        if isinstance(values, dict):
+            merged[name] = {**preset.get(name, {}), **values}
+    return merged
+
+
 def parse_sets(items: list[str]) -> dict[str, dict[str, Any]]:
     """`--set section.key=value` items → {section: {key: value}}; values parse as TOML."""
     out: dict[str, dict[str, Any]] = {}
