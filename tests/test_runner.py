@@ -208,6 +208,23 @@ def test_sigusr1_lets_the_running_job_finish_and_starts_no_other(tmp_path):
     assert states == [("done", 1), ("pending", 0)]  # finished, not checkpointed and stopped
 
 
+def test_a_worker_killed_during_a_drain_makes_the_run_incomplete_not_drained(tmp_path):
+    """The OOM killer during a drain: the job it held is unfinished, which exit 4 says (6
+    would tell a batch script that the started jobs finished)."""
+    db = tmp_path / "runs.sqlite"
+    proc = subprocess.Popen([sys.executable, "-m", "lrlbench", "run", "--algo", "sac",
+                             "--orders", "2", *SMOKE, "--steps-per-task", "640",
+                             "--db", str(db)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    worker = mid_task_worker(db, proc)
+    proc.send_signal(signal.SIGUSR1)
+    os.kill(worker, signal.SIGKILL)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 4, out + err
+    assert "incomplete" in out and "drained" not in out
+    assert rows(db, "select state from jobs order by id") == [("running",), ("pending",)]
+
+
 @pytest.mark.parametrize(("args", "message"), [
     (["--algo", "ewk"], "unknown method 'ewk'; valid: all, "),
     (["--algo", "sac", "--no-new-jobs-after", "90"],

@@ -117,7 +117,8 @@ def run_local(url: str, experiment_id: int, protocol: Protocol, checkpoint_dir: 
         console.print(f"[red]error: {store.display_url} cannot be read "
                       f"({one_line(e.orig)})[/]", highlight=False)
         return "store lost"
-    return outcome(jobs, interrupted=stop.is_set(), drained=drain.due())
+    died = any(p.exitcode not in (0, None) for p in procs)
+    return outcome(jobs, interrupted=stop.is_set(), drained=drain.due(), died=died)
 
 
 def _signal(procs: list[BaseProcess], signum: int) -> None:
@@ -141,16 +142,18 @@ def _poll(store: Store, experiment_id: int, pinned: Fingerprint | None,
     return None
 
 
-def outcome(jobs: list[JobRow], *, interrupted: bool, drained: bool = False) -> str:
+def outcome(jobs: list[JobRow], *, interrupted: bool, drained: bool = False,
+            died: bool = False) -> str:
     """What a run came to: 'interrupted', 'drained' (jobs left unstarted: no new job was to
-    start), 'incomplete' (jobs left unfinished: their workers died), 'failed' (some job failed)
-    or 'done' (every job of the grid finished); the executors add 'store lost'. `EXIT_CODES`
-    maps each to the command's exit code."""
+    start, and every started one finished), 'incomplete' (jobs left unfinished: their workers
+    died, `died`, even during a drain), 'failed' (some job failed) or 'done' (every job of the
+    grid finished); the executors add 'store lost'. `EXIT_CODES` maps each to the command's
+    exit code."""
     states = {j.state for j in jobs}
     if interrupted:
         return "interrupted"
     if states & {JobState.PENDING, JobState.RUNNING}:
-        return "drained" if drained else "incomplete"
+        return "drained" if drained and not died else "incomplete"
     return "failed" if JobState.FAILED in states else "done"
 
 

@@ -37,6 +37,10 @@ class RayExecutorError(RuntimeError):
     """The Ray executor cannot run here (Ray missing, or a cluster the database cannot serve)."""
 
 
+DIED = "died"
+"""How a Ray task that failed outside its job (its worker killed, out of memory) settles."""
+
+
 def run_job_task(url: str, experiment_id: int, job_id: int, protocol: Protocol,
                  checkpoint_dir: str, threads: int, poll_s: float = 1.0,
                  pinned: Fingerprint | None = None, deadline: float | None = None) -> str:
@@ -147,14 +151,16 @@ class RayCluster:
 
         previous = signal.signal(signal.SIGINT, on_sigint)
         announce = DeadlineNotice(deadline, console)
-        lost = False
+        lost = died = False
         try:
             with JobsDisplay(console, protocol) as display:
                 while pending and not interrupted.is_set() and not lost:
                     announce.check()
                     done, pending = ray.wait(pending, num_returns=len(pending), timeout=poll_s)
                     for ref in done:
-                        lost |= _settle(ray, ref, refs[ref], console) == "store lost"
+                        settled = _settle(ray, ref, refs[ref], console)
+                        lost |= settled == "store lost"
+                        died |= settled == DIED
                     try:
                         if pinned is not None:
                             store.check_same(pinned)
@@ -178,7 +184,8 @@ class RayCluster:
             signal.signal(signal.SIGINT, previous)
         jobs = store.jobs(experiment_id, methods)
         store.close()
-        return outcome(jobs, interrupted=interrupted.is_set(), drained=Drain(deadline).due())
+        return outcome(jobs, interrupted=interrupted.is_set(), drained=Drain(deadline).due(),
+                       died=died)
 
 
 def _check_reachable(address: str) -> None:
@@ -195,12 +202,13 @@ def _check_reachable(address: str) -> None:
 
 def _settle(ray: Any, ref: Any, job_id: int, console: Console) -> str | None:
     """Collect a finished task's outcome; a task that failed outside its job is reported, not
-    raised (its job stays claimable, so `lrlbench resume` picks it up)."""
+    raised (its job stays claimable, so `lrlbench resume` picks it up), and settles as
+    `DIED`."""
     try:
         return ray.get(ref)
     except ray.exceptions.TaskCancelledError:
-        pass
+        return None
     except ray.exceptions.RayError as e:
         console.print(f"[red]Ray task of job {job_id} failed:[/] {str(e).splitlines()[0]}",
                       highlight=False)
-    return None
+        return DIED
