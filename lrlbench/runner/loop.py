@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lrlbench.envs import FlatEnv
+from lrlbench.runner.allocator import release_free_heap
 from lrlbench.sac.agent import SACAgent
 
 
@@ -120,6 +121,7 @@ def train_tasks(
         obs = None if done else next_obs
         if done:
             progress.episode_return, episode_return = episode_return, 0.0
+            release_free_heap()  # a flat resident size over a long run (runner.allocator)
         if agent.can_update(task):
             # Losses are read at episode ends only: convert them (a device sync) there.
             last = (step + 1) % episode == 0
