@@ -27,8 +27,7 @@ from lrlbench.sac.config import SACConfig
 
 torch.set_num_threads(1)
 method, past, updates, release, episode = {method!r}, {past}, {updates}, {release}, {episode}
-methods_overhead.CURRENT = past  # prepared_agent's current task, after `past` earlier ones
-agent = methods_overhead.prepared_agent(method, 1000, SACConfig())
+agent = methods_overhead.prepared_agent(method, 1000, SACConfig(), current=past)
 page = os.sysconf("SC_PAGE_SIZE")
 def rss():
     return int(open("/proc/self/statm").read().split()[1]) * page / 2**20

@@ -25,11 +25,13 @@ TARGETS = {"sac": 1.0, "oracle": 1.2, "l2": 1.2, "ewc": 1.2, "agem": 1.6, "er": 
            "clonex": 1.6}
 
 
-def prepared_agent(name: str, transitions: int, config: SACConfig) -> SACAgent:
+def prepared_agent(name: str, transitions: int, config: SACConfig, current: int = CURRENT
+                   ) -> SACAgent:
+    """The method's agent at task `current`, after `current` past tasks of random rows."""
     method = available()[name].build()
     agent = SACAgent(OBS, ACT, TASKS, config, seed=0, method=method)
     gen = torch.Generator().manual_seed(1)
-    for task in range(CURRENT + 1):
+    for task in range(current + 1):
         agent.begin_task(task)
         fields = (torch.randn(transitions, OBS, generator=gen),
                   torch.rand(transitions, ACT, generator=gen) * 2 - 1,
@@ -38,7 +40,7 @@ def prepared_agent(name: str, transitions: int, config: SACConfig) -> SACAgent:
                   torch.zeros(transitions))
         for row in zip(*(f.numpy() for f in fields), strict=True):
             agent.buffers[task].add(*row)
-        if task < CURRENT:
+        if task < current:
             for _ in range(5):
                 agent.update(task)
             agent.end_task(task)
