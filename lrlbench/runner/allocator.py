@@ -10,8 +10,9 @@ object leaking. Measured on the `quick` grid (issue 16): two GEM workers grew to
 13.3 GB in their third task and were killed by the OOM killer on a 24 GiB machine; in a probe
 at the quick shapes, 600 updates of GEM's third task took a process from 557 to 867 MiB, and
 to 491 MiB with `release_free_heap` at every episode's end, at a cost within noise
-(`benchmarks/heap_release.py`: 0.99–1.04× GEM's update time). Fixing the threshold instead (`mallopt`) also keeps memory
-flat but sends every such block through mmap and page faults: GEM ran at half its speed.
+(`benchmarks/heap_release.py`: 0.99–1.04× GEM's update time). Fixing the threshold
+instead (`mallopt`) also keeps memory flat but sends every such block through mmap and page
+faults: GEM ran at half its speed.
 It changes where memory lives, never what is computed.
 """
 
