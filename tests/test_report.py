@@ -319,6 +319,25 @@ def test_matrix_a_heatmap_per_method(results) -> None:
     assert len(fig.axes) == 6  # and one colour bar
 
 
+def test_figures_count_only_the_runs_they_draw(tmp_path: Path) -> None:
+    """A queued job adds nothing to a panel's mean, so the panel must not count it as a run."""
+    url = f"sqlite:///{tmp_path / 'runs.sqlite'}"
+    store = Store(url, clock=lambda: datetime(2025, 1, 1, tzinfo=UTC))
+    store.init_schema()
+    exp = store.get_or_create_experiment("exp", {"sac": {"steps_per_task": STEPS}},
+                                         provenance=PROV)
+    add_job(store, exp, "l2", "forward", FORWARD, 0, p=L2)
+    add_job(store, exp, "ewc", "forward", FORWARD, 0, p=SAC_FWD, state="running", rows=1)
+    add_job(store, exp, "l2", "forward", FORWARD, 1, state="pending")  # queued last: a
+    add_job(store, exp, "ewc", "forward", FORWARD, 1, state="pending")  # claim takes the oldest
+    store.close()
+    queued = load_results(url, "exp")
+    heatmaps = [ax for ax in figure("matrix", queued).axes if ax.images]
+    assert [ax.get_title() for ax in heatmaps] == ["l2 (1 run(s))",
+                                                  "ewc (1 run(s), 1 incomplete)"]
+    assert series(figure("3", queued).axes[0]) == ["l2", "ewc (1 of 1 runs incomplete)"]
+
+
 @pytest.mark.parametrize(("name", "suffix", "magic"), [
     ("2", ".png", b"\x89PNG"), ("3", ".svg", b"<?xml"), ("4", ".pdf", b"%PDF"),
     ("matrix", ".png", b"\x89PNG")])

@@ -221,8 +221,9 @@ def figure_curves(results: Results, methods: Sequence[str] | None = None,
     ev = ev.assign(method=ev.job_id.map(drawn.jobs.method))
     curves = ev.groupby(["method", "j", "x"]).mean_return.agg(["mean", "std"])
     drawable = set(curves.index.droplevel("x"))
-    unfinished = drawn.jobs[~drawn.jobs.complete].method.value_counts()
-    runs = drawn.jobs.method.value_counts()
+    evaluated = drawn.jobs[drawn.jobs.index.isin(ev.job_id.unique())]  # not started: no run
+    unfinished = evaluated[~evaluated.complete].method.value_counts()
+    runs = evaluated.method.value_counts()
     colour = colours(results)
     span = selected.steps_per_task
     fig, axes = grid(k, 5, (3.3, 2.6), sharex=True, sharey=True, extra_width=LEGEND_WIDTH)
@@ -300,6 +301,7 @@ def figure_matrix(results: Results, methods: Sequence[str] | None = None,
     provenance = drawn.provenance_note(strict=strict)
     finals = drawn.finals()
     owners = drawn.jobs.method.to_numpy()
+    started = ~np.isnan(finals.p).all(axis=(1, 2))
     means = {m: _nanmean(finals.p[owners == m]) for m in drawn.methods()}
     means = {m: v for m, v in means.items() if not np.isnan(v).all()}  # not started yet
     if not means:
@@ -316,8 +318,9 @@ def figure_matrix(results: Results, methods: Sequence[str] | None = None,
         ax.set_yticks(range(k), order, fontsize=7)
         ax.set_xlabel("evaluated on task j", fontsize=8)
         ax.set_ylabel("after training task i", fontsize=8)
-        n = int((owners == method).sum())
-        incomplete = int((~drawn.jobs.complete.to_numpy()[owners == method]).sum())
+        mine = (owners == method) & started  # the runs the mean is over
+        n = int(mine.sum())
+        incomplete = int((mine & ~drawn.jobs.complete.to_numpy()).sum())
         ax.set_title(f"{method} ({n} run(s)" + (f", {incomplete} incomplete)" if incomplete
                                                 else ")"), fontsize=9)
         if len(means) * k * k <= ANNOTATED_CELLS:
