@@ -328,8 +328,9 @@ def test_figures_count_only_the_runs_they_draw(tmp_path: Path) -> None:
                                          provenance=PROV)
     add_job(store, exp, "l2", "forward", FORWARD, 0, p=L2)
     add_job(store, exp, "ewc", "forward", FORWARD, 0, p=SAC_FWD, state="running", rows=1)
-    add_job(store, exp, "l2", "forward", FORWARD, 1, state="pending")  # queued last: a
-    add_job(store, exp, "ewc", "forward", FORWARD, 1, state="pending")  # claim takes the oldest
+    # queued after the others: a claim takes the oldest pending job
+    add_job(store, exp, "l2", "forward", FORWARD, 1, state="pending")
+    add_job(store, exp, "ewc", "forward", FORWARD, 1, state="pending")
     store.close()
     queued = load_results(url, "exp")
     heatmaps = [ax for ax in figure("matrix", queued).axes if ax.images]
