@@ -77,12 +77,22 @@ SAC_SUCCESS_FWD = np.array([[1, 0, 0], [0, 1, 0], [0, 0.5, 1]])
 SAC_SUCCESS_REV = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1]])
 
 
-def build(path: Path) -> str:
+def new_store(path: Path) -> tuple[str, Store]:
+    """An empty results database at `path`, with its URL."""
     url = f"sqlite:///{path}"
     store = Store(url, clock=lambda: datetime(2025, 1, 1, tzinfo=UTC))
     store.init_schema()
-    exp = store.get_or_create_experiment("exp", {"sac": {"steps_per_task": STEPS}},
-                                         provenance=PROV)
+    return url, store
+
+
+def add_experiment(store: Store, name: str) -> int:
+    return store.get_or_create_experiment(name, {"sac": {"steps_per_task": STEPS}},
+                                          provenance=PROV)
+
+
+def build(path: Path) -> str:
+    url, store = new_store(path)
+    exp = add_experiment(store, "exp")
     ones = np.ones((3, 3))
     add_job(store, exp, "oracle", "forward", FORWARD, 0, p=ORACLE_0, success=ones)
     add_job(store, exp, "oracle", "forward", FORWARD, 1, p=ORACLE_1, success=ones)
@@ -96,16 +106,13 @@ def build(path: Path) -> str:
     add_job(store, exp, "gem", "forward", FORWARD, 0, p=SAC_FWD, state="failed", rows=1)
     add_job(store, exp, "er", "forward", FORWARD, 0, state="pending")
 
-    single = store.get_or_create_experiment("single", {"sac": {"steps_per_task": STEPS}},
-                                            provenance=PROV)
+    single = add_experiment(store, "single")
     add_job(store, single, "retired", "forward", FORWARD, 0, p=L2)  # not registered
     add_job(store, single, "sac", "forward", FORWARD, 0, p=SAC_FWD, initial=[-1, -2, -3])
-    mixed = store.get_or_create_experiment("mixed", {"sac": {"steps_per_task": STEPS}},
-                                           provenance=PROV)
+    mixed = add_experiment(store, "mixed")
     add_job(store, mixed, "sac", "forward", FORWARD, 0, p=SAC_FWD)
     add_job(store, mixed, "sac", "pair", ("T0", "T1"), 0, p=SAC_FWD[:2, :2])
-    waiting = store.get_or_create_experiment("waiting", {"sac": {"steps_per_task": STEPS}},
-                                             provenance=PROV)
+    waiting = add_experiment(store, "waiting")
     add_job(store, waiting, "sac", "forward", FORWARD, 0, state="pending")
     store.close()
     return url
@@ -321,11 +328,8 @@ def test_matrix_a_heatmap_per_method(results) -> None:
 
 def test_figures_count_only_the_runs_they_draw(tmp_path: Path) -> None:
     """A queued job adds nothing to a panel's mean, so the panel must not count it as a run."""
-    url = f"sqlite:///{tmp_path / 'runs.sqlite'}"
-    store = Store(url, clock=lambda: datetime(2025, 1, 1, tzinfo=UTC))
-    store.init_schema()
-    exp = store.get_or_create_experiment("exp", {"sac": {"steps_per_task": STEPS}},
-                                         provenance=PROV)
+    url, store = new_store(tmp_path / "runs.sqlite")
+    exp = add_experiment(store, "exp")
     add_job(store, exp, "l2", "forward", FORWARD, 0, p=L2)
     add_job(store, exp, "ewc", "forward", FORWARD, 0, p=SAC_FWD, state="running", rows=1)
     # queued after the others: a claim takes the oldest pending job
