@@ -301,9 +301,10 @@ def figure_matrix(results: Results, methods: Sequence[str] | None = None,
     provenance = drawn.provenance_note(strict=strict)
     finals = drawn.finals()
     owners = drawn.jobs.method.to_numpy()
-    started = ~np.isnan(finals.p).all(axis=(1, 2))
-    means = {m: _nanmean(finals.p[owners == m]) for m in drawn.methods()}
-    means = {m: v for m, v in means.items() if not np.isnan(v).all()}  # not started yet
+    started = ~np.isnan(finals.p).all(axis=(1, 2))  # a queued job is no run
+    runs = {m: (owners == m) & started for m in drawn.methods()}
+    runs = {m: mine for m, mine in runs.items() if mine.any()}
+    means = {m: _nanmean(finals.p[mine]) for m, mine in runs.items()}
     if not means:
         raise ReportError(f"no final evaluation written yet in experiment "
                           f"{results.experiment!r}; nothing to draw")
@@ -318,9 +319,8 @@ def figure_matrix(results: Results, methods: Sequence[str] | None = None,
         ax.set_yticks(range(k), order, fontsize=7)
         ax.set_xlabel("evaluated on task j", fontsize=8)
         ax.set_ylabel("after training task i", fontsize=8)
-        mine = (owners == method) & started  # the runs the mean is over
-        n = int(mine.sum())
-        incomplete = int((mine & ~drawn.jobs.complete.to_numpy()).sum())
+        n = int(runs[method].sum())
+        incomplete = int((runs[method] & ~drawn.jobs.complete.to_numpy()).sum())
         ax.set_title(f"{method} ({n} run(s)" + (f", {incomplete} incomplete)" if incomplete
                                                 else ")"), fontsize=9)
         if len(means) * k * k <= ANNOTATED_CELLS:
