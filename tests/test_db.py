@@ -685,6 +685,36 @@ def test_schema_4_upgrades_with_dm_control_unknown_and_new_attempts_record_it(
     store.close()
 
 
+def test_schema_5_upgrades_with_resumed_attempts_steps_unknown_and_the_rest_kept(
+        db_url: str) -> None:
+    """Before schema 6 an attempt that resumed stored the job's absolute step as its own count;
+    the upgrade marks those counts unknown and keeps every other value. A job's steps/s is its
+    own steps over its attempts' wall time, so it needs none of them."""
+    schema_2_database(db_url)
+    engine = create_engine(db_url)
+    with engine.begin() as conn:
+        migrate.upgrade(conn, "0005")
+        conn.execute(text("UPDATE jobs SET step = 640, attempt = 2 WHERE id = 1"))
+        conn.execute(text("UPDATE attempts SET wall_s = 30.0, env_steps = 200, "
+                          "peak_rss_bytes = 1000 WHERE job_id = 1"))
+        conn.execute(text("INSERT INTO attempts (job_id, attempt, worker, claimed_at, checkpoint, "
+                          "wall_s, env_steps, peak_rss_bytes) VALUES (1, 2, 'old-host:2', "
+                          "'2025-01-02 00:00:00', '/ckpt/job1-attempt1.pt', 50.0, 640, 2000)"))
+    engine.dispose()
+    old = dump(db_url)["attempts"]
+    store = Store(db_url)
+    assert store.upgrade() == (5, SCHEMA_VERSION)
+    new = dump(db_url)["attempts"]
+    steps_column = 17  # attempts.env_steps
+    assert [row[steps_column] for row in new] == [200, None]
+    assert [row[:steps_column] + row[steps_column + 1:] for row in new] \
+        == [row[:steps_column] + row[steps_column + 1:] for row in old]
+    (done,) = [j for j in store.result_jobs(1) if j.id == 1]
+    assert done.cost.wall_s == 80.0 and done.cost.steps == 640
+    assert done.cost.steps_per_s == 8.0 and done.cost.peak_rss_bytes == 2000
+    store.close()
+
+
 # -- PostgreSQL only --------------------------------------------------------------------------
 
 def test_postgres_leases_use_the_database_clock(postgres_url: str) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import os
 import signal
@@ -160,6 +162,16 @@ def test_ctrl_c_checkpoints_and_resume_finishes(tmp_path):
     assert resumed.returncode == 0, resumed.stderr
     assert rows(db, "select state from jobs") == [("done",)]
     assert rows(db, "select count(*) from evaluations where kind='final'") == [(4,)]
+    # Each attempt counts the steps it took: the stop checkpointed at an episode's end and the
+    # resume took over there, so the two add up to the job's steps exactly.
+    (steps,), = rows(db, "select step from jobs")
+    attempts = rows(db, "select env_steps, wall_s from attempts order by attempt")
+    assert len(attempts) == 2 and 0 < attempts[1][0] < steps
+    assert sum(n for n, _ in attempts) == steps
+    table = lrlbench("report", "--table", "--format", "csv", "--db", str(db))
+    assert table.returncode == 0, table.stderr
+    (sac,) = csv.DictReader(io.StringIO(table.stdout))
+    assert float(sac["steps_per_s"]) == pytest.approx(steps / sum(w for _, w in attempts), abs=0.01)
 
 
 def test_no_new_jobs_after_leaves_the_grid_pending_exit_6_and_resume_finishes(tmp_path):

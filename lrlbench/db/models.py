@@ -26,7 +26,7 @@ from sqlalchemy import (
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 # Bump with every migration in lrlbench/db/migrations/versions (revision "000N" is schema N).
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 
 # The natural keys; the stores' on-conflict clauses name the same columns.
 JOB_KEY = ("experiment_id", "method", "order_id", "seed")
@@ -187,7 +187,8 @@ class Attempt(Base):
     precision: Mapped[str | None] = mapped_column(String(16))
     # Schema 4: what the attempt cost, set when it ends (NULL: it died, or before schema 4).
     wall_s: Mapped[float | None] = mapped_column(Float)
-    env_steps: Mapped[int | None]  # environment steps this attempt took
+    env_steps: Mapped[int | None]  # steps this attempt took (schema 6: NULL if it resumed
+    # before schema 6, which counted from 0 instead of from where it resumed)
     peak_rss_bytes: Mapped[int | None] = mapped_column(BigInteger)
     # Schema 5: dm-control builds the tasks' MJCF, so it shapes the physics too (NULL: unknown).
     dm_control_version: Mapped[str | None] = mapped_column(String(64))

@@ -70,17 +70,21 @@ class ResultJob:
 @dataclass(frozen=True)
 class JobCost:
     """What a job cost over all its attempts (schema 4; None: unknown, e.g. still running or
-    run before schema 4): wall time and environment steps summed over the attempts that
-    recorded them, peak resident memory their maximum, and the bytes the method keeps."""
+    run before schema 4): wall time summed over the attempts that recorded it, the job's own
+    steps (its position: all of them once done), peak resident memory the attempts' maximum,
+    and the bytes the method keeps."""
 
     wall_s: float | None
-    env_steps: int | None
+    steps: int
     peak_rss_bytes: int | None
     method_bytes: int | None
 
     @property
     def steps_per_s(self) -> float | None:
-        return self.env_steps / self.wall_s if self.wall_s and self.env_steps else None
+        """The job's steps per second of its attempts' wall time: what a step of this job
+        cost, so work an interrupted attempt lost (redone, or thrown away with a checkpoint
+        that could not be used) counts against it rather than inflating the pace."""
+        return self.steps / self.wall_s if self.wall_s and self.steps else None
 
 
 @dataclass(frozen=True)
@@ -200,13 +204,12 @@ def _jobs(conn: Connection, experiment_id: int) -> list[ResultJob]:
     so the attempt that wrote the job's final state is the one numbered so."""
     columns = [getattr(Attempt, c) for c in PROVENANCE_COLUMNS]
     stmt = (select(Job.id, Job.method, Job.order_id, Job.order_json, Job.seed, Job.state,
-                   Job.method_bytes, Job.attempt, *columns)
+                   Job.method_bytes, Job.step, Job.attempt, *columns)
             .outerjoin(Attempt, and_(Attempt.job_id == Job.id, Attempt.attempt == Job.attempt))
             .where(Job.experiment_id == experiment_id).order_by(Job.id))
     mine = Attempt.job_id.in_(select(Job.id).where(Job.experiment_id == experiment_id))
     costs = {r.job_id: r for r in conn.execute(
         select(Attempt.job_id, func.sum(Attempt.wall_s).label("wall_s"),
-               func.sum(Attempt.env_steps).label("env_steps"),
                func.max(Attempt.peak_rss_bytes).label("peak_rss"))
         .where(mine).group_by(Attempt.job_id))}
     drift: dict[int, list[tuple[int, float, float]]] = {}
@@ -219,10 +222,10 @@ def _jobs(conn: Connection, experiment_id: int) -> list[ResultJob]:
     jobs = []
     for r in conn.execute(stmt):
         c = costs.get(r.id)
-        cost = JobCost(c.wall_s if c else None, c.env_steps if c else None,
-                       c.peak_rss if c else None, r.method_bytes)
+        cost = JobCost(c.wall_s if c else None, r.step, c.peak_rss if c else None,
+                       r.method_bytes)
         jobs.append(ResultJob(r.id, r.method, r.order_id, tuple(json.loads(r.order_json)),
-                              r.seed, r.state, provenance_of(r[8:]) if r.attempt else None,
+                              r.seed, r.state, provenance_of(r[9:]) if r.attempt else None,
                               cost, tuple(drift.get(r.id, ()))))
     return jobs
 

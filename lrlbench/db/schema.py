@@ -156,13 +156,23 @@ def _check_recorded(db: Database, found: int) -> None:
              (4, "policy_drift" in tables),
              (3, "lrlbench_version" in columns),    # the attempts' provenance
              (2, "attempts" in tables))
-    actual = next((version for version, present in marks if present), 1)
+    structure = next((version for version, present in marks if present), 1)
     by_alembic = int(revision) if revision and revision.isdigit() else 1
-    if found != actual or by_alembic != actual:
+    if found != by_alembic or _tables_of(by_alembic) != structure:
+        actual = by_alembic if _tables_of(by_alembic) == structure else structure
         raise DatabaseError(f"{db.display_url}: meta.schema_version says {found} but its tables "
                             f"are those of schema {actual} (alembic revision {revision or 'none'})"
                             f"; it was changed outside lrlbench, so nothing was changed: restore "
                             f"a backup, or set schema_version back to {actual}")
+
+
+DATA_ONLY = (6,)
+"""Schemas whose migration changed stored values, not tables (6: resumed attempts' steps)."""
+
+
+def _tables_of(version: int) -> int:
+    """The schema whose tables `version` has: the newest at or before it that changed them."""
+    return max(v for v in range(1, version + 1) if v not in DATA_ONLY)
 
 
 def _version_in(conn: Connection) -> int | None:

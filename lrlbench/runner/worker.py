@@ -199,8 +199,8 @@ def run_job(store: Store, url: str, job: ClaimedJob, protocol: Protocol, checkpo
     agent = SACAgent(FlatEnv.observation_dim, FlatEnv.action_dim, len(tasks), protocol.sac,
                      seed=job.seed, method=protocol.build_method(job.method))
     state = resume_state(job, identity)
-    progress = Progress(task_index=state["task_index"] if state else 0,
-                        step=state["agent"]["env_steps"] if state else 0)
+    start_step = state["agent"]["env_steps"] if state else 0  # where this attempt takes over
+    progress = Progress(task_index=state["task_index"] if state else 0, step=start_step)
     stop_heartbeat = threading.Event()
     beat = threading.Thread(target=_heartbeat, daemon=True,
                             args=(url, job, progress, protocol.lease_seconds, stop_heartbeat,
@@ -208,14 +208,16 @@ def run_job(store: Store, url: str, job: ClaimedJob, protocol: Protocol, checkpo
     beat.start()
     sink = DatabaseSink(store, job, identity, checkpoint_path(checkpoint_dir, job), progress)
     try:
-        sink.start(state["agent"]["env_steps"] if state else None)
+        sink.start(start_step if state else None)
         run = LifelongRun(agent, tasks, protocol.schedule(), sink, stop_requested,
                           joint=agent.method.layout == "joint")
-        started, steps_before = time.perf_counter(), agent.env_steps
+        started = time.perf_counter()
 
         def record_cost() -> None:  # on the attempt's own row, done or interrupted
+            # The steps this attempt took: the agent's count is restored from the checkpoint
+            # inside `run.run`, so it is measured from `start_step`, not from its value here.
             store.end_attempt(job.id, job.attempt, wall_s=time.perf_counter() - started,
-                              env_steps=agent.env_steps - steps_before,
+                              env_steps=agent.env_steps - start_step,
                               peak_rss_bytes=peak_rss_bytes())
 
         try:
