@@ -184,15 +184,27 @@ def test_database_without_the_marker_is_marked_by_run(tmp_path: Path, finished_d
 
 # -- 6. db upgrade when the recorded schema and the tables disagree ------------------------------
 
-def test_upgrade_refuses_a_hand_edited_schema_row(tmp_path: Path, finished_db: Path) -> None:
+@pytest.mark.parametrize(("recorded", "revision", "says"), [
+    ("2", None, f"meta.schema_version says 2 but its tables are those of schema {SCHEMA_VERSION}"),
+    # Schema 6 changed data, not tables: a current file edited to say 5 is still refused.
+    ("5", None, f"meta.schema_version says 5 but its tables are those of schema {SCHEMA_VERSION}"),
+    (str(SCHEMA_VERSION), "0000",
+     f"its alembic revision 0000 disagrees with its tables and meta.schema_version (schema "
+     f"{SCHEMA_VERSION}); it was changed outside lrlbench, so nothing was changed: restore a "
+     f"backup, or set alembic_version back to {SCHEMA_VERSION:04d}"),
+])
+def test_upgrade_refuses_a_hand_edited_schema_row(tmp_path: Path, finished_db: Path,
+                                                  recorded: str, revision: str | None,
+                                                  says: str) -> None:
     db = tmp_path / "runs.sqlite"
     shutil.copy(finished_db, db)
     with sqlite3.connect(db) as con:
-        con.execute("update meta set value = '2' where key = 'schema_version'")
+        con.execute("update meta set value = ? where key = 'schema_version'", (recorded,))
+        if revision is not None:
+            con.execute("update alembic_version set version_num = ?", (revision,))
     before = dump(f"sqlite:///{db}")
     result = lrlbench("db", "upgrade", "--db", str(db))
-    one_line_error(result, 2, f"meta.schema_version says 2 but its tables are those of schema "
-                              f"{SCHEMA_VERSION}")
+    one_line_error(result, 2, says)
     assert dump(f"sqlite:///{db}") == before and not list(tmp_path.glob("*.bak"))
 
 

@@ -142,6 +142,15 @@ def _mark(db: Database, conn: Connection) -> None:
                  .on_conflict_do_nothing(index_elements=["key"]))
 
 
+DATA_ONLY = (6,)
+"""Schemas whose migration changed stored values, not tables (6: resumed attempts' steps)."""
+
+
+def _tables_of(version: int) -> int:
+    """The schema whose tables `version` has: the newest at or before it that changed them."""
+    return max((v for v in range(1, version + 1) if v not in DATA_ONLY), default=1)
+
+
 def _check_recorded(db: Database, found: int) -> None:
     """Refuse to upgrade when `meta.schema_version` disagrees with the tables or with Alembic's
     revision (a hand-edited row): migrating from the wrong version would change nothing, or
@@ -158,21 +167,20 @@ def _check_recorded(db: Database, found: int) -> None:
              (2, "attempts" in tables))
     structure = next((version for version, present in marks if present), 1)
     by_alembic = int(revision) if revision and revision.isdigit() else 1
-    if found != by_alembic or _tables_of(by_alembic) != structure:
-        actual = by_alembic if _tables_of(by_alembic) == structure else structure
-        raise DatabaseError(f"{db.display_url}: meta.schema_version says {found} but its tables "
-                            f"are those of schema {actual} (alembic revision {revision or 'none'})"
-                            f"; it was changed outside lrlbench, so nothing was changed: restore "
-                            f"a backup, or set schema_version back to {actual}")
-
-
-DATA_ONLY = (6,)
-"""Schemas whose migration changed stored values, not tables (6: resumed attempts' steps)."""
-
-
-def _tables_of(version: int) -> int:
-    """The schema whose tables `version` has: the newest at or before it that changed them."""
-    return max(v for v in range(1, version + 1) if v not in DATA_ONLY)
+    fits_alembic, fits_meta = (_tables_of(v) == structure for v in (by_alembic, found))
+    if found == by_alembic and fits_alembic:
+        return
+    if fits_meta and not fits_alembic:  # meta and tables agree: the revision row was changed
+        wrong = (f"its alembic revision {revision or 'none'} disagrees with its tables and "
+                 f"meta.schema_version (schema {found})")
+        fix = f"set alembic_version back to {found:04d}"
+    else:  # the revision is trusted where it fits the tables (a data-only schema's do both)
+        actual = by_alembic if fits_alembic else structure
+        wrong = (f"meta.schema_version says {found} but its tables are those of schema {actual}"
+                 f" (alembic revision {revision or 'none'})")
+        fix = f"set schema_version back to {actual}"
+    raise DatabaseError(f"{db.display_url}: {wrong}; it was changed outside lrlbench, so "
+                        f"nothing was changed: restore a backup, or {fix}")
 
 
 def _version_in(conn: Connection) -> int | None:
