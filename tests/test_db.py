@@ -25,7 +25,7 @@ import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from conftest import dump
-from sqlalchemy import create_engine, text
+from sqlalchemy import create_engine, inspect, text
 from sqlalchemy import exc as sa_exc
 
 import lrlbench
@@ -700,12 +700,13 @@ def test_schema_5_upgrades_with_resumed_attempts_steps_unknown_and_the_rest_kept
         conn.execute(text("INSERT INTO attempts (job_id, attempt, worker, claimed_at, checkpoint, "
                           "wall_s, env_steps, peak_rss_bytes) VALUES (1, 2, 'old-host:2', "
                           "'2025-01-02 00:00:00', '/ckpt/job1-attempt1.pt', 50.0, 640, 2000)"))
+        steps_column = [c["name"] for c in inspect(conn).get_columns("attempts")].index(
+            "env_steps")
     engine.dispose()
     old = dump(db_url)["attempts"]
     store = Store(db_url)
     assert store.upgrade() == (5, SCHEMA_VERSION)
     new = dump(db_url)["attempts"]
-    steps_column = 17  # attempts.env_steps
     assert [row[steps_column] for row in new] == [200, None]
     assert [row[:steps_column] + row[steps_column + 1:] for row in new] \
         == [row[:steps_column] + row[steps_column + 1:] for row in old]
