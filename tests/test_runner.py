@@ -156,7 +156,7 @@ def test_ctrl_c_checkpoints_and_resume_finishes(tmp_path):
     code, out = interrupted_run(db, "--workers", "1", "--steps-per-task", "3000")
     assert code == 130
     assert "lrlbench resume --experiment" in out
-    state, checkpoint = rows(db, "select state, checkpoint from jobs")[0]
+    state, checkpoint, stopped_at = rows(db, "select state, checkpoint, step from jobs")[0]
     assert state == "pending" and checkpoint and Path(checkpoint).exists()
     resumed = lrlbench("resume", "--db", str(db), "--workers", "1")
     assert resumed.returncode == 0, resumed.stderr
@@ -168,6 +168,7 @@ def test_ctrl_c_checkpoints_and_resume_finishes(tmp_path):
     attempts = rows(db, "select env_steps, wall_s from attempts order by attempt")
     assert len(attempts) == 2 and 0 < attempts[1][0] < steps
     assert sum(n for n, _ in attempts) == steps
+    assert stopped_at == attempts[0][0]  # the pending job showed where it resumed, not a heartbeat
     table = lrlbench("report", "--table", "--format", "csv", "--db", str(db))
     assert table.returncode == 0, table.stderr
     (sac,) = csv.DictReader(io.StringIO(table.stdout))

@@ -117,6 +117,7 @@ class DatabaseSink:
         self.store, self.job, self.identity, self.checkpoint_file, self.progress = (
             store, job, identity, checkpoint_file, progress)
         self._started, self._steps_at_start = time.perf_counter(), progress.step
+        self._saved: tuple[int, int] | None = None  # (task index, step) of the last checkpoint
 
     def _fenced(self, ok: bool) -> None:
         if not ok:
@@ -138,6 +139,9 @@ class DatabaseSink:
         checkpoint.save(self.checkpoint_file, state, self.identity, self.job.attempt)
         self._fenced(self.store.set_checkpoint(self.job.id, self.job.attempt,
                                                str(self.checkpoint_file)))
+        # After a task's last checkpoint the next task is K for the last one: show task K−1.
+        self._saved = (min(state["task_index"], len(self.job.order) - 1),
+                       state["agent"]["env_steps"])
         previous = self.job.checkpoint
         if previous and Path(previous) != self.checkpoint_file \
                 and Path(previous).parent == self.checkpoint_file.parent:
@@ -151,6 +155,16 @@ class DatabaseSink:
         elapsed = time.perf_counter() - self._started
         self.progress.task_index, self.progress.step = task_index, global_step
         self.progress.steps_per_s = (global_step - self._steps_at_start) / max(elapsed, 1e-9)
+
+    def park(self, lease_seconds: float) -> None:
+        """On an interruption, with the heartbeat stopped: record the last checkpoint's
+        position, where the job resumes, not the last heartbeat's (up to one interval old)."""
+        if self._saved is not None:
+            self.progress.task_index, self.progress.step = self._saved
+            self._fenced(self.store.heartbeat(
+                self.job.id, self.job.attempt, task_index=self.progress.task_index,
+                step=self.progress.step, steps_per_s=self.progress.steps_per_s,
+                lease_seconds=lease_seconds))
 
     def write_drift(self, rows: Sequence[DriftRow]) -> None:
         self._fenced(self.store.write_drift(self.job.id, self.job.attempt, rows))
@@ -224,6 +238,9 @@ def run_job(store: Store, url: str, job: ClaimedJob, protocol: Protocol, checkpo
             run.run(state)
         except Interrupted:
             record_cost()
+            stop_heartbeat.set()
+            beat.join()  # so no heartbeat in flight overwrites the position parked next
+            sink.park(protocol.lease_seconds)
             raise
         record_cost()
         sink.finish(agent.env_steps, protocol.lease_seconds, rows=len(run.phases),
