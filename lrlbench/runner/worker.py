@@ -239,7 +239,8 @@ def run_job(store: Store, url: str, job: ClaimedJob, protocol: Protocol, checkpo
         except Interrupted:
             record_cost()
             stop_heartbeat.set()
-            beat.join()  # so no heartbeat in flight overwrites the position parked next
+            beat.join(timeout=10)  # a heartbeat in flight must not overwrite what park writes;
+            # bounded, so a database that stopped answering cannot hang the stop
             sink.park(protocol.lease_seconds)
             raise
         record_cost()
