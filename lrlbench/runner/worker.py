@@ -117,7 +117,8 @@ class DatabaseSink:
         self.store, self.job, self.identity, self.checkpoint_file, self.progress = (
             store, job, identity, checkpoint_file, progress)
         self._started, self._steps_at_start = time.perf_counter(), progress.step
-        self._saved: tuple[int, int] | None = None  # (task index, step) of the last checkpoint
+        # (task index, step) where the job resumes: this attempt's start, then its last checkpoint
+        self._saved = (progress.task_index, progress.step)
 
     def _fenced(self, ok: bool) -> None:
         if not ok:
@@ -157,14 +158,14 @@ class DatabaseSink:
         self.progress.steps_per_s = (global_step - self._steps_at_start) / max(elapsed, 1e-9)
 
     def park(self, lease_seconds: float) -> None:
-        """On an interruption, with the heartbeat stopped: record the last checkpoint's
-        position, where the job resumes, not the last heartbeat's (up to one interval old)."""
-        if self._saved is not None:
-            self.progress.task_index, self.progress.step = self._saved
-            self._fenced(self.store.heartbeat(
-                self.job.id, self.job.attempt, task_index=self.progress.task_index,
-                step=self.progress.step, steps_per_s=self.progress.steps_per_s,
-                lease_seconds=lease_seconds))
+        """On an interruption, with the heartbeat stopped: record where the job resumes (the
+        last checkpoint, or the attempt's start if it saved none), not the last heartbeat's
+        position, which is up to one interval old."""
+        self.progress.task_index, self.progress.step = self._saved
+        self._fenced(self.store.heartbeat(
+            self.job.id, self.job.attempt, task_index=self.progress.task_index,
+            step=self.progress.step, steps_per_s=self.progress.steps_per_s,
+            lease_seconds=lease_seconds))
 
     def write_drift(self, rows: Sequence[DriftRow]) -> None:
         self._fenced(self.store.write_drift(self.job.id, self.job.attempt, rows))
