@@ -161,11 +161,10 @@ class DatabaseSink:
         """On an interruption, with the heartbeat stopped: record where the job resumes (the
         last checkpoint, or the attempt's start if it saved none), not the last heartbeat's
         position, which is up to one interval old."""
-        self.progress.task_index, self.progress.step = self._saved
+        task_index, step = self._saved
         self._fenced(self.store.heartbeat(
-            self.job.id, self.job.attempt, task_index=self.progress.task_index,
-            step=self.progress.step, steps_per_s=self.progress.steps_per_s,
-            lease_seconds=lease_seconds))
+            self.job.id, self.job.attempt, task_index=task_index, step=step,
+            steps_per_s=self.progress.steps_per_s, lease_seconds=lease_seconds))
 
     def write_drift(self, rows: Sequence[DriftRow]) -> None:
         self._fenced(self.store.write_drift(self.job.id, self.job.attempt, rows))
