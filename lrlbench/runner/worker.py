@@ -161,7 +161,9 @@ class DatabaseSink:
         """On an interruption, with the heartbeat stopped: record where the job resumes (the
         last checkpoint, or the attempt's start if it saved none), not the last heartbeat's
         position, which is up to one interval old."""
-        task_index, step = self._saved
+        self._record_position(*self._saved, lease_seconds)
+
+    def _record_position(self, task_index: int, step: int, lease_seconds: float) -> None:
         self._fenced(self.store.heartbeat(
             self.job.id, self.job.attempt, task_index=task_index, step=step,
             steps_per_s=self.progress.steps_per_s, lease_seconds=lease_seconds))
@@ -173,10 +175,7 @@ class DatabaseSink:
                ) -> None:
         """Last heartbeat with the final position, then mark the job done (`rows`: its p
         matrix's rows, which the database checks are all stored)."""
-        self._fenced(self.store.heartbeat(
-            self.job.id, self.job.attempt, task_index=len(self.job.order) - 1,
-            step=global_step, steps_per_s=self.progress.steps_per_s,
-            lease_seconds=lease_seconds))
+        self._record_position(len(self.job.order) - 1, global_step, lease_seconds)
         self._fenced(self.store.finish_job(self.job.id, self.job.attempt, rows=rows,
                                            method_bytes=method_bytes))
 
@@ -239,8 +238,9 @@ def run_job(store: Store, url: str, job: ClaimedJob, protocol: Protocol, checkpo
         except Interrupted:
             record_cost()
             stop_heartbeat.set()
-            beat.join(timeout=10)  # a heartbeat in flight must not overwrite what park writes;
-            # bounded, so a database that stopped answering cannot hang the stop
+            # A heartbeat in flight must not overwrite what park writes; the wait is bounded so
+            # that a database that stopped answering cannot hang the stop.
+            beat.join(timeout=10)
             sink.park(protocol.lease_seconds)
             raise
         record_cost()
