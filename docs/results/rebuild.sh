@@ -9,7 +9,8 @@ OUT=docs/results
 report() { lrlbench report --db "$DB" --experiment quick "$@"; }
 
 report --table --order forward --format md --out "$OUT/table1.md"
-report --table --order reverse --format md --out "$OUT/table1-reverse.md"  # shuffled: with its runs
+report --table --order reverse --format md --out "$OUT/table1-reverse.md"
+report --table --order shuffled --format md --out "$OUT/table1-shuffled.md"
 report --table --order forward --against paper --format md --out "$OUT/against-paper.md"
 report --claims --format md --out "$OUT/claims.md"
 report --forgetting --order forward --format md --out "$OUT/forgetting.md"
