@@ -20,10 +20,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+import psycopg
 import pytest
 import torch
-from sqlalchemy import Engine, create_engine, inspect, text
+from sqlalchemy import Connection, Engine, create_engine, inspect, text
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import ProgrammingError
 from sqlalchemy.pool import NullPool
 
 from lrlbench.db import Store, results
@@ -156,7 +158,24 @@ def _databases(backend: str, request: pytest.FixtureRequest, tmp_path: Path
     if engine is not None:
         with engine.connect() as conn:
             for name in created:
-                conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+                _drop_database(conn, name)
+
+
+def _drop_database(conn: Connection, name: str, wait_s: float = 30.0) -> None:
+    """Drop a test database, closing any session a test left open. A non-superuser may not
+    terminate an autovacuum worker that happens to be in the database at that moment (the
+    server says "must be a member of the role whose process is being terminated"); such a
+    worker finishes within milliseconds on a test database, so wait it out rather than fail."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+            return
+        except ProgrammingError as e:
+            if not isinstance(e.orig, psycopg.errors.InsufficientPrivilege) \
+                    or time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
