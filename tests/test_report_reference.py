@@ -135,6 +135,8 @@ def test_table_with_multitask_p_best_and_ft(results) -> None:
     assert (mt["category"], mt["P_final"], mt["P_best"], mt["runs"]) == ("upper bound", 700,
                                                                          700, 1)
     assert np.isnan(mt["BWT"]) and np.isnan(mt["FT"]) and mt["success"] == 0
+    # its one row is the joint training's end: no zero-shot entry, whatever K (here 2)
+    assert np.isnan(mt["FWT_init"]) and np.isnan(mt["forgetting"])
     sac = rows["sac"]
     # P_final per run: 700, 700, 705, 695; seed 0's best point is after task 0 (600) or the
     # end (700): 700; the others' best is the end

@@ -99,6 +99,7 @@ def method_table(results: Results, methods: Sequence[str] | None = None,
     transfer = forward_transfer(results, finals.job_ids[lifelong], ft_basis)
     ft = np.full(len(owner), np.nan)
     ft[lifelong] = transfer.ft
+    fwt = np.where(lifelong, run.fwt, np.nan)  # multitask's one row has no zero-shot entries
     rows = []
     for method in order:
         mine = owner == method
@@ -109,7 +110,7 @@ def method_table(results: Results, methods: Sequence[str] | None = None,
                      "P_final": performance.mean, "P_std": performance.std,
                      "P_best": best[mine].mean(), "IQM": iqm, "IQM_low": low,
                      "IQM_high": high, "BWT": run.bwt[mine].mean(),
-                     "FWT_init": run.fwt[mine].mean(), "FT": ft[mine].mean(),
+                     "FWT_init": fwt[mine].mean(), "FT": ft[mine].mean(),
                      "forgetting": run.forgetting[mine].mean(),
                      "success": last_success[mine].mean(axis=-1).mean(),
                      **_mean_where_known(jobs[mine], COST_COLUMNS), "runs": performance.n})
