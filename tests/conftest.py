@@ -262,9 +262,10 @@ def final_matrices(db: Path | str) -> dict[tuple, np.ndarray]:
     return matrices
 
 
-def interrupted_run(db: Path, *extra: str, until: str = "checkpoint is not null"
-                    ) -> tuple[int, str]:
-    """Start a long smoke run, wait until a job row matches `until`, then Ctrl-C it."""
+def interrupted_run(db: Path, *extra: str, until: str = "checkpoint is not null",
+                    driver_sigterm: bool = False) -> tuple[int, str]:
+    """Start a long smoke run, wait until a job row matches `until`, then Ctrl-C it (SIGINT to
+    its process group), or with `driver_sigterm` send SIGTERM to the driver alone."""
     proc = subprocess.Popen([sys.executable, "-m", "lrlbench", "run", "--algo", "sac",
                              "--preset", "smoke", "--db", str(db), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -277,7 +278,10 @@ def interrupted_run(db: Path, *extra: str, until: str = "checkpoint is not null"
         except Exception:  # no tables yet
             pass
         time.sleep(0.1)
-    os.killpg(proc.pid, signal.SIGINT)
+    if driver_sigterm:
+        os.kill(proc.pid, signal.SIGTERM)
+    else:
+        os.killpg(proc.pid, signal.SIGINT)
     out, _ = proc.communicate(timeout=60)
     return proc.returncode, out
 

@@ -112,11 +112,15 @@ def test_sqlite_refused_on_a_multi_node_cluster_before_anything_is_written(tmp_p
         cluster.communicate("", timeout=120)
 
 
-def test_ctrl_c_of_the_ray_driver_checkpoints_and_resume_finishes(tmp_path: Path,
-                                                                  ray_address: str) -> None:
+@pytest.mark.parametrize("driver_sigterm", [False, True], ids=["ctrl-c", "sigterm-to-driver"])
+def test_ctrl_c_of_the_ray_driver_checkpoints_and_resume_finishes(
+        tmp_path: Path, ray_address: str, driver_sigterm: bool) -> None:
+    """Ctrl-C, or SIGTERM to the driver alone (`timeout`, systemd, a batch scheduler), cancels
+    the Ray tasks, which checkpoint; the run exits 130 and resume finishes the job."""
     db = tmp_path / "runs.sqlite"
     ray_args = ["--executor", "ray", "--ray-address", ray_address]
-    code, out = interrupted_run(db, *ray_args, "--steps-per-task", "3000")
+    code, out = interrupted_run(db, *ray_args, "--steps-per-task", "3000",
+                                driver_sigterm=driver_sigterm)
     assert code == 130 and "lrlbench resume --experiment" in out, out
     state, checkpoint = rows(db, "select state, checkpoint from jobs")[0]
     assert state == "pending" and checkpoint and Path(checkpoint).exists()

@@ -7,7 +7,8 @@ checkpoint; a task that finds it finished returns. So Ray's retries, a second dr
 `lrlbench resume` all converge on one run of each job, and the fencing on `jobs.attempt` refuses
 every write of an attempt that lost its lease.
 
-Ctrl-C in the driver cancels the tasks: Ray delivers the cancel as SIGINT to each running task,
+Ctrl-C in the driver (or SIGINT or SIGTERM to it alone, as `timeout`, systemd and batch
+schedulers send) cancels the tasks: Ray delivers the cancel as SIGINT to each running task,
 which (like a local worker) checkpoints at the next episode boundary and puts its job back to
 pending. Ray is imported only here, so the local executor never needs it.
 """
@@ -141,15 +142,16 @@ class RayCluster:
         refs = {task.remote(url, experiment_id, job_id, protocol, str(checkpoint_dir.resolve()),
                             cpus_per_job, 1.0, pinned, deadline): job_id for job_id in job_ids}
         pending = list(refs)
-        # Ctrl-C sets a flag the loop checks, rather than a KeyboardInterrupt that could land
-        # inside Ray's or the database's calls; a second Ctrl-C interrupts at once.
+        # Ctrl-C or SIGTERM sets a flag the loop checks, rather than a KeyboardInterrupt that
+        # could land inside Ray's or the database's calls; a second signal acts at once.
         interrupted = threading.Event()
 
-        def on_sigint(*_: object) -> None:
+        def on_signal(*_: object) -> None:
             interrupted.set()
             signal.signal(signal.SIGINT, signal.default_int_handler)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
-        previous = signal.signal(signal.SIGINT, on_sigint)
+        previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         announce = DeadlineNotice(deadline, console)
         lost = died = False
         try:
@@ -181,7 +183,8 @@ class RayCluster:
                 for ref in pending:
                     _settle(ray, ref, refs[ref], console)
         finally:
-            signal.signal(signal.SIGINT, previous)
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
         jobs = store.jobs(experiment_id, methods)
         store.close()
         return outcome(jobs, interrupted=interrupted.is_set(), drained=Drain(deadline).due(),
