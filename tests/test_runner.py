@@ -151,9 +151,13 @@ def test_four_workers_share_one_sqlite_file(tmp_path):
     assert workers >= 2
 
 
-def test_ctrl_c_checkpoints_and_resume_finishes(tmp_path):
+@pytest.mark.parametrize("driver_sigterm", [False, True], ids=["ctrl-c", "sigterm-to-driver"])
+def test_ctrl_c_checkpoints_and_resume_finishes(tmp_path, driver_sigterm):
+    """Ctrl-C, or SIGTERM to the driver alone (`timeout`, systemd, a batch scheduler), stops
+    the workers at a checkpoint; exit 130, and resume finishes the job exactly."""
     db = tmp_path / "runs.sqlite"
-    code, out = interrupted_run(db, "--workers", "1", "--steps-per-task", "3000")
+    code, out = interrupted_run(db, "--workers", "1", "--steps-per-task", "3000",
+                                driver_sigterm=driver_sigterm)
     assert code == 130
     assert "lrlbench resume --experiment" in out
     state, checkpoint, stopped_at = rows(db, "select state, checkpoint, step from jobs")[0]
