@@ -12,6 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from lrlbench.cli.app import app
+from lrlbench.envs import load_suite
 
 SHIPPED = Path(__file__).parents[1] / "tasks" / "dclaw10.toml"
 runner = CliRunner()
@@ -25,9 +26,9 @@ def lrlbench(*args: str) -> subprocess.CompletedProcess[str]:
 def test_tasks_list_shows_every_task():
     result = runner.invoke(app, ["tasks", "list"])
     assert result.exit_code == 0, result.output
-    for i, shape in enumerate(["square plate", "long bar", "5-point star"]):
-        assert shape in result.output, i
-    assert "T9" in result.output and "shuffled" in result.output
+    for task in load_suite().tasks.values():
+        assert task.id in result.output and task.shape in result.output, task.id
+    assert "shuffled" in result.output
 
 
 def test_tasks_check_runs_one_random_and_one_scripted_episode_per_task():
@@ -66,9 +67,17 @@ def test_train_writes_curve_csv_and_png(tmp_path):
 
 
 def test_help_is_fast_and_imports_no_torch():
-    code = ("import sys; from lrlbench.cli.app import app; "
-            "assert 'torch' not in sys.modules and 'mujoco' not in sys.modules")
-    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+    """`--help` of the app and its heaviest commands answers without importing torch, MuJoCo
+    or Ray (each costs seconds)."""
+    code = ("import sys\nfrom lrlbench.cli.app import app\n"
+            "for args in (['--help'], ['run', '--help'], ['report', '--help']):\n"
+            "    try:\n        app(args)\n    except SystemExit as e:\n"
+            "        assert e.code == 0, (args, e.code)\n"
+            "print(sorted({'torch', 'mujoco', 'ray'} & set(sys.modules)))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "--algo" in result.stdout and result.stdout.splitlines()[-1] == "[]", result.stdout
 
 
 def finished_by_two_revisions(db: Path) -> None:

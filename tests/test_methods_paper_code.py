@@ -241,10 +241,13 @@ def test_clos_authors_init_is_xavier_not_orthonormal():
     agent = make_agent(OrthogSubspace(AUTHORS))
     for layer in (m for m in agent.actor.trunk if isinstance(m, nn.Linear)):
         w = layer.weight.detach()
-        assert w.abs().max() <= math.sqrt(6 / sum(w.shape))
+        bound = math.sqrt(6 / sum(w.shape))
+        # Xavier's range, filled (PyTorch's default, 1/√fan_in, stays below 0.9 of it here)
+        assert 0.9 * bound < w.abs().max() <= bound
         assert (w.T @ w - torch.eye(w.shape[1])).abs().max() > 0.1  # not orthonormal
     for head in agent.actor.heads:  # the authors' two Linear(F, act) heads, each Xavier
-        assert head.weight.abs().max() <= math.sqrt(6 / (TINY.trunk_out + ACT))
+        bound = math.sqrt(6 / (TINY.trunk_out + ACT))
+        assert 0.9 * bound < head.weight.abs().max() <= bound
 
 
 def test_clos_authors_takes_plain_adam_steps_in_the_first_task_then_cayley_sgd():

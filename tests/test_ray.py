@@ -14,9 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import ray
 from conftest import final_matrices, interrupted_run, lrlbench, mid_task_worker, rows
-
-ray = pytest.importorskip("ray")
 
 SMOKE = ["--preset", "smoke"]
 LONG_JOB = ["--algo", "sac", "--preset", "smoke", "--steps-per-task", "640",

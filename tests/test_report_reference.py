@@ -275,7 +275,6 @@ def test_export_csv_read_back_and_idempotent(url: str, tmp_path: Path) -> None:
 
 
 def test_export_tensorboard_read_back(url: str, tmp_path: Path) -> None:
-    pytest.importorskip("tensorboard")
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     for _ in range(2):
@@ -292,7 +291,6 @@ def test_export_tensorboard_read_back(url: str, tmp_path: Path) -> None:
 
 
 def test_export_mlflow_read_back(url: str, tmp_path: Path) -> None:
-    pytest.importorskip("mlflow")
     from mlflow.tracking import MlflowClient
 
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"

@@ -559,9 +559,11 @@ def test_xavier_initialisation_is_the_authors_and_leaves_a_methods_own_actor_alo
     assert first.abs().max() <= math.sqrt(6 / (21 + first.shape[0]))
     assert first.abs().max() > 0.9 * math.sqrt(6 / (21 + first.shape[0]))  # fills its range
     head = agent.actor.heads[0].weight
-    assert head.abs().max() <= math.sqrt(6 / (head.shape[1] + 9))
+    assert 0.9 * math.sqrt(6 / (head.shape[1] + 9)) < head.abs().max() <= math.sqrt(
+        6 / (head.shape[1] + 9))
     for w in agent.critics[1].weights:
-        assert w.abs().max() <= math.sqrt(6 / (w.shape[1] + w.shape[2]))
+        bound = math.sqrt(6 / (w.shape[1] + w.shape[2]))
+        assert 0.9 * bound < w.abs().max() <= bound
     again = SACAgent(21, 9, 2, config, seed=0)
     assert torch.equal(again.actor.trunk[0].weight, first)  # deterministic from the seed
     clos = SACAgent(21, 9, 2, config, seed=0, method=get("clos").build())
