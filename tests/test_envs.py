@@ -121,13 +121,19 @@ def test_holding_the_reset_pose_action_keeps_the_claw_still(task_id):
 
 
 def test_targets_respect_the_speed_limit(flat_envs):
+    """A full action in either direction commands the joint range's end, clipped to one control
+    step's travel at the servo's speed from the current angle (ROBEL's rule), both ways."""
     env = flat_envs["T3"]
-    env.reset()
-    start = env._qpos.copy()
-    env.step(np.ones(ACT_DIM, np.float32))
     max_step = SUITE.claw.max_joint_speed * SUITE.timing.control_timestep
-    ctrl = env._data.ctrl[env._ctrl_idx]
-    assert np.all(ctrl - start <= max_step + 1e-9)
+    low, high = env.task.action_map.low, env.task.action_map.high  # the claw's joint ranges
+    for sign in (1.0, -1.0):
+        start = env.reset()[:9]  # the observation's joint angles
+        env.step(np.full(ACT_DIM, sign, np.float32))
+        ctrl = env._data.ctrl[env._ctrl_idx]
+        wanted = np.clip(np.clip(high if sign > 0 else low, start - max_step, start + max_step),
+                         low, high)
+        np.testing.assert_allclose(ctrl, wanted, rtol=0, atol=1e-6)
+        assert np.isclose(np.abs(ctrl - start), max_step, rtol=0, atol=1e-6).any()  # it binds
 
 
 def test_scripted_gait_turns_the_valve(flat_envs):
