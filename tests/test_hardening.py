@@ -10,6 +10,7 @@ import io
 import json
 import os
 import pickle
+import re
 import shutil
 import signal
 import socket
@@ -295,7 +296,8 @@ def test_full_disk_is_one_line_and_leaves_no_temporary_file(tmp_path: Path) -> N
         db = disk / "runs.sqlite"
         result = lrlbench("run", *LONG[:-1], "2000", "--db", str(db), cwd=tmp_path)
         assert result.returncode in (3, 5), result.stdout + result.stderr
-        assert "No space left" in result.stdout + result.stderr or "full" in result.stderr
+        assert re.search(r"No space left|disk is full", result.stdout + result.stderr), (
+            result.stdout + result.stderr)
         assert "Traceback" not in result.stdout + result.stderr
         assert not list(disk.rglob("*.tmp"))
         con = sqlite3.connect(db)
