@@ -562,10 +562,11 @@ def test_provenance_collected_from_this_environment() -> None:
     assert prov.versions["lrlbench"] == lrlbench.__version__ and "sqlalchemy" in prov.versions
     assert prov.host
     checkout = Path(lrlbench.__file__).resolve().parent.parent
-    if (checkout / ".git").exists():  # imported from a git checkout (CI's clean clone is one)
-        head = subprocess.run(["git", "-C", str(checkout), "rev-parse", "HEAD"],
-                              capture_output=True, text=True, check=True).stdout.strip()
-        assert prov.git_sha == head and re.fullmatch("[0-9a-f]{40}", prov.git_sha)
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=checkout, capture_output=True,
+                          text=True)
+    if (checkout / ".git").exists() and head.returncode == 0:  # a checkout git can read
+        assert prov.git_sha == head.stdout.strip()
+        assert re.fullmatch("[0-9a-f]{40}", prov.git_sha)
 
 
 # -- provenance per attempt (schema 3) ------------------------------------------------------
