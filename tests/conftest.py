@@ -8,6 +8,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import math
 import signal
 import sqlite3
 import subprocess
@@ -72,6 +73,13 @@ def run_lifelong(method: Method, *, order: tuple[str, ...] = ("T0", "T3"),
     LifelongRun(agent, task_envs(order, suite, seed), schedule, sink,
                 joint=method.layout == "joint").run(checkpoint)
     return LifelongResult(agent, sink)
+
+
+def assert_xavier_uniform(weight: torch.Tensor, fan_in: int, fan_out: int) -> None:
+    """`weight` is Xavier-uniform for these fans: inside ±√(6/(fan_in+fan_out)) and filling
+    it (max > 0.9 of it), which PyTorch's default 1/√fan_in init does not do here."""
+    bound = math.sqrt(6 / (fan_in + fan_out))
+    assert 0.9 * bound < weight.detach().abs().max() <= bound, (weight.shape, bound)
 
 
 def assert_same(a: object, b: object) -> None:

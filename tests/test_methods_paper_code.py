@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import assert_xavier_uniform
 from torch import Tensor, nn
 
 from lrlbench.methods.clos import CLOSConfig, OrthogSubspace, authors_cayley_step
@@ -241,13 +242,10 @@ def test_clos_authors_init_is_xavier_not_orthonormal():
     agent = make_agent(OrthogSubspace(AUTHORS))
     for layer in (m for m in agent.actor.trunk if isinstance(m, nn.Linear)):
         w = layer.weight.detach()
-        bound = math.sqrt(6 / sum(w.shape))
-        # Xavier's range, filled (PyTorch's default, 1/√fan_in, stays below 0.9 of it here)
-        assert 0.9 * bound < w.abs().max() <= bound
+        assert_xavier_uniform(w, w.shape[1], w.shape[0])
         assert (w.T @ w - torch.eye(w.shape[1])).abs().max() > 0.1  # not orthonormal
     for head in agent.actor.heads:  # the authors' two Linear(F, act) heads, each Xavier
-        bound = math.sqrt(6 / (TINY.trunk_out + ACT))
-        assert 0.9 * bound < head.weight.abs().max() <= bound
+        assert_xavier_uniform(head.weight, TINY.trunk_out, ACT)
 
 
 def test_clos_authors_takes_plain_adam_steps_in_the_first_task_then_cayley_sgd():

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from conftest import assert_xavier_uniform
 from torch import Tensor
 
 from lrlbench.sac.agent import SACAgent
@@ -549,21 +550,16 @@ def test_xavier_initialisation_is_the_authors_and_leaves_a_methods_own_actor_alo
     """`sac.init=xavier`: Xavier-uniform bounds on the default actor (heads as their mean and
     log-std halves) and on every critic layer, seeded like the default; CLOS keeps its
     orthonormal trunk."""
-    import math
-
     from lrlbench.methods.registry import get
 
     config = SACConfig(init="xavier")
     agent = SACAgent(21, 9, 2, config, seed=0)
     first = agent.actor.trunk[0].weight
-    assert first.abs().max() <= math.sqrt(6 / (21 + first.shape[0]))
-    assert first.abs().max() > 0.9 * math.sqrt(6 / (21 + first.shape[0]))  # fills its range
+    assert_xavier_uniform(first, 21, first.shape[0])
     head = agent.actor.heads[0].weight
-    assert 0.9 * math.sqrt(6 / (head.shape[1] + 9)) < head.abs().max() <= math.sqrt(
-        6 / (head.shape[1] + 9))
+    assert_xavier_uniform(head, head.shape[1], 9)
     for w in agent.critics[1].weights:
-        bound = math.sqrt(6 / (w.shape[1] + w.shape[2]))
-        assert 0.9 * bound < w.abs().max() <= bound
+        assert_xavier_uniform(w, w.shape[2], w.shape[1])
     again = SACAgent(21, 9, 2, config, seed=0)
     assert torch.equal(again.actor.trunk[0].weight, first)  # deterministic from the seed
     clos = SACAgent(21, 9, 2, config, seed=0, method=get("clos").build())
