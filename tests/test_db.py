@@ -258,15 +258,16 @@ def test_db_commands(db_url: str) -> None:
     assert Store(db_url).info()["state"] == "current"
 
 
+def db(*args: str) -> subprocess.CompletedProcess[str]:
+    """`lrlbench db ARGS` in a fresh process, as a user runs it."""
+    return subprocess.run([sys.executable, "-m", "lrlbench", "db", *args],
+                          capture_output=True, text=True, env={**os.environ, "COLUMNS": "200"})
+
+
 def test_db_commands_never_create_or_touch(tmp_path: Path) -> None:
     """`db upgrade` and `db info` on a mistyped path create nothing; `db upgrade` of an
     empty file has nothing to migrate; `db info` of a current file leaves it byte-identical
     (read-only: not even SQLite's WAL files appear)."""
-    def db(*args: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run([sys.executable, "-m", "lrlbench", "db", *args],
-                              capture_output=True, text=True,
-                              env={**os.environ, "COLUMNS": "200"})
-
     missing = tmp_path / "typo.sqlite"
     for command in ("upgrade", "info"):
         result = db(command, "--db", str(missing))
@@ -284,6 +285,96 @@ def test_db_commands_never_create_or_touch(tmp_path: Path) -> None:
     result = db("info", "--db", str(current))
     assert result.returncode == 0 and "current" in result.stdout, result.stderr
     assert sorted(tmp_path.iterdir()) == files and file_hash(current) == before
+
+
+def test_snapshot_is_consistent_while_a_writer_works(db_path: Path, tmp_path: Path) -> None:
+    """`db snapshot` has what is committed but still only in the -wal (a copy of the file alone
+    loses it), leaves out an open transaction without waiting for it, changes no byte of the
+    source, and writes one file at rest that lrlbench opens as the same results."""
+    store = Store(sqlite_url(db_path))
+    store.init_schema()
+    eid = store.get_or_create_experiment("e", {"lr": 3e-4}, provenance=PROV)
+    store.add_jobs(eid, specs(3))
+    assert store.claim_job(eid, "w", LEASE) is not None
+    source_id = store.database_id()  # what a checkpoint names: the copy keeps it
+    committed = dump(sqlite_url(db_path))
+    writer = sqlite3.connect(db_path, isolation_level=None)
+    writer.execute("BEGIN IMMEDIATE")
+    writer.execute("UPDATE jobs SET step = 999")  # not committed when the snapshot runs
+    wal = Path(f"{db_path}-wal")
+    assert wal.stat().st_size > 0  # the committed rows are (partly) in the WAL only
+    file_only = tmp_path / "file-only.sqlite"
+    file_only.write_bytes(db_path.read_bytes())
+    assert dump(sqlite_url(file_only)) != committed  # what `cp` of the file alone would keep
+    before = file_hash(db_path)
+    dest = tmp_path / "published" / "copy.sqlite"
+    dest.parent.mkdir()
+    result = db("snapshot", str(dest), "--db", str(db_path))
+    writer.execute("ROLLBACK")
+    writer.close()
+    assert result.returncode == 0, result.stderr
+    assert "2 pending, 1 running; the 1 running are copied as running" in result.stdout
+    assert file_hash(db_path) == before
+    assert sorted(p.name for p in dest.parent.iterdir()) == ["copy.sqlite"]
+    assert dest.read_bytes()[18:20] == b"\x01\x01"  # rollback journal: one file, no -wal
+    assert dump(sqlite_url(dest)) == committed
+    copied = Store(sqlite_url(dest), read_only=True)
+    assert copied.database_id() == source_id
+    assert [j.state for j in copied.jobs(eid)] == [JobState.RUNNING, JobState.PENDING,
+                                                   JobState.PENDING]
+    copied.close()
+    store.close()
+
+
+def test_snapshot_refusals_leave_every_file_as_it_was(db_path: Path, tmp_path: Path) -> None:
+    """Each refusal is one line and exit 2, before any byte is written: an existing file unless
+    --replace, and even then only an lrlbench database with no -wal of its own; the source
+    itself; a missing directory; a newer schema. --replace of an lrlbench database works."""
+    store = Store(sqlite_url(db_path))
+    store.init_schema()
+    store.add_jobs(store.get_or_create_experiment("e", {}, provenance=PROV), specs(2))
+    store.close()
+    older = tmp_path / "older.sqlite"
+    assert db("snapshot", str(older), "--db", str(db_path)).returncode == 0
+    store = Store(sqlite_url(db_path))
+    store.add_jobs(store.experiment_id("e"), specs(3))
+    store.close()
+    text_file = tmp_path / "notes.sqlite"
+    text_file.write_text("not a database\n")
+    stale = tmp_path / "stale.sqlite"
+    stale.write_bytes(older.read_bytes())
+    Path(f"{stale}-wal").write_bytes(b"\0" * 64)
+    def files() -> dict[Path, str]:  # the source's empty -wal/-shm: any read-only open makes them
+        return {p: file_hash(p) for p in tmp_path.iterdir() if not p.name.startswith(
+            f"{db_path.name}-")}
+
+    before = files()
+    for args, needle in [
+        ((str(older),), f"{older} exists; pass --replace to replace it"),
+        ((str(text_file), "--replace"), "not a readable SQLite database"),
+        ((str(stale), "--replace"), f"{stale}-wal exists: {stale} is open elsewhere"),
+        ((str(db_path), "--replace"), "is the database being copied"),
+        ((str(tmp_path / "no-such-dir" / "copy.sqlite"),), "no-such-dir is not a directory"),
+    ]:
+        result = db("snapshot", *args, "--db", str(db_path))
+        assert result.returncode == 2 and needle in result.stderr, (args, result.stderr)
+        assert len(result.stderr.strip().splitlines()) == 1
+        assert files() == before
+    assert count(sqlite_url(older), "jobs") == 2
+    result = db("snapshot", str(older), "--replace", "--db", str(db_path))
+    assert result.returncode == 0 and "3 pending" in result.stdout, result.stderr
+    assert dump(sqlite_url(older)) == dump(sqlite_url(db_path))
+    set_schema_version(sqlite_url(db_path), SCHEMA_VERSION + 1)
+    result = db("snapshot", str(tmp_path / "new.sqlite"), "--db", str(db_path))
+    assert result.returncode == 2 and "written by a newer lrlbench" in result.stderr
+    assert not (tmp_path / "new.sqlite").exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".partial")]
+
+
+def test_snapshot_of_postgresql_points_to_pg_dump(postgres_url: str, tmp_path: Path) -> None:
+    result = db("snapshot", str(tmp_path / "copy.sqlite"), "--db", postgres_url)
+    assert result.returncode == 2 and "copy a PostgreSQL database with pg_dump" in result.stderr
+    assert not list(tmp_path.iterdir())
 
 
 def test_text_file_refused_untouched(tmp_path: Path) -> None:

@@ -1,8 +1,10 @@
-"""`lrlbench db upgrade | info`: migrate a results database, and say what it is."""
+"""`lrlbench db upgrade | info | snapshot`: migrate a results database, say what it is, and copy
+it consistently while it is being written."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.table import Table
@@ -12,7 +14,7 @@ from lrlbench.cli.common import DEFAULT_DB, DbOption, UserError, console, db_url
 if TYPE_CHECKING:
     from lrlbench.db import Store
 
-app = typer.Typer(help="The results database: schema upgrades and information.",
+app = typer.Typer(help="The results database: schema upgrades, information and snapshots.",
                   no_args_is_help=True)
 
 
@@ -59,6 +61,31 @@ def info(db: DbOption = DEFAULT_DB) -> None:
     for key, value in details.items():
         table.add_row(key, value)
     console.print(table)
+
+
+@app.command()
+def snapshot(
+    dest: Annotated[Path, typer.Argument(help="The SQLite file to write.")],
+    db: DbOption = DEFAULT_DB,
+    replace: Annotated[bool, typer.Option(
+        "--replace", help="Replace DEST if it is an lrlbench database.")] = False,
+) -> None:
+    """Copy a SQLite results database to DEST, consistent even while workers write to it
+    (SQLite's online backup; DEST appears complete or not at all)."""
+    from lrlbench.db import DatabaseError, JobState
+    from lrlbench.db.snapshot import snapshot as take_snapshot
+
+    try:
+        store = _existing(db, writable=False)
+        states = take_snapshot(store, dest, replace=replace)
+    except DatabaseError as e:
+        raise UserError(str(e)) from None
+    counts = ", ".join(f"{n} {state}" for state, n in sorted(states.items())) or "no jobs"
+    running = states[JobState.RUNNING]
+    note = (f"; the {running} running are copied as running (their workers go on in the "
+            "source)" if running else "")
+    console.print(f"{store.display_url} → {dest}: {counts}{note}", highlight=False,
+                  soft_wrap=True)
 
 
 def _existing(db: str, *, writable: bool) -> Store:

@@ -6,8 +6,9 @@ clock, the read-only identity check); `schema` and `migrate` create and upgrade 
 are its tables; `experiments` creates and finds experiments ("named, else the latest");
 `queue` is the job queue (claims, leases, attempts, fenced idempotent writes); `provenance`
 says which code, libraries, machine and precision computed an attempt; `results` is the one
-reader of what jobs computed (latest row wins, a job's provenance). `Store` (`store`) is the
-thin facade a process holds; `open_store` opens one for the command line.
+reader of what jobs computed (latest row wins, a job's provenance); `snapshot` copies a SQLite
+file consistently while workers write to it. `Store` (`store`) is the thin facade a process
+holds; `open_store` opens one for the command line.
 """
 
 from lrlbench.db.connection import Fingerprint, one_line

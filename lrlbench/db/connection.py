@@ -20,7 +20,7 @@ import sqlite3
 import time
 import uuid
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import closing, contextmanager, suppress
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -337,6 +337,30 @@ def _read_only_sqlite(path: Path) -> Engine:
     return create_engine(
         "sqlite://", poolclass=NullPool,
         creator=lambda: sqlite3.connect(uri, uri=True, timeout=SQLITE_BUSY_TIMEOUT_MS / 1000))
+
+
+def copy_sqlite(source: Path, dest: Path) -> None:
+    """Copy the SQLite file `source` to `dest` with the online backup (read-only on `source`),
+    checked and in rollback-journal mode; `dest` appears, or is replaced, all at once."""
+    partial = dest.with_name(f".{dest.name}.{os.getpid()}.partial")
+    try:
+        with closing(sqlite3.connect(f"file:{quote(str(source.absolute()))}?mode=ro", uri=True,
+                                     timeout=SQLITE_BUSY_TIMEOUT_MS / 1000)) as src, \
+                closing(sqlite3.connect(partial)) as dst:
+            src.backup(dst)
+            dst.execute("PRAGMA journal_mode=DELETE")
+            problems = [row[0] for row in dst.execute("PRAGMA quick_check(3)")]
+        if problems != ["ok"]:
+            raise DatabaseError(f"the copy of {source} failed its check ({problems[0]}); "
+                                f"{dest} was not written")
+        os.replace(partial, dest)
+    except (sqlite3.Error, OSError) as e:
+        raise DatabaseError(f"copying {source} to {dest} failed ({one_line(e)}); {dest} was "
+                            "not written") from None
+    finally:
+        for leftover in (partial, *(Path(f"{partial}{s}") for s in ("-journal", "-wal", "-shm"))):
+            with suppress(FileNotFoundError):
+                leftover.unlink()
 
 
 def _check_sqlite_place(url: str, path: Path) -> None:

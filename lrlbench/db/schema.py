@@ -15,7 +15,7 @@ from sqlalchemy import Connection, func, inspect, select, text
 
 import lrlbench
 from lrlbench.db import migrate
-from lrlbench.db.connection import MARKER, Database, version_text
+from lrlbench.db.connection import MARKER, Database, copy_sqlite, version_text
 from lrlbench.db.errors import DatabaseError
 from lrlbench.db.models import SCHEMA_VERSION, Experiment, Meta
 
@@ -67,8 +67,7 @@ def upgrade(db: Database) -> tuple[int | None, int]:
         return found, found
     backup = None if found is None else backup_path(db, found)
     if backup is not None and db.path is not None:
-        with sqlite3.connect(db.path) as src, sqlite3.connect(backup) as dst:
-            src.backup(dst)
+        copy_sqlite(db.path, backup)
     with db.schema_transaction() as conn:
         _migrate(db, conn)
     return found, SCHEMA_VERSION
