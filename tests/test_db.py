@@ -344,6 +344,7 @@ def test_snapshot_refusals_leave_every_file_as_it_was(db_path: Path, tmp_path: P
     stale = tmp_path / "stale.sqlite"
     stale.write_bytes(older.read_bytes())
     Path(f"{stale}-wal").write_bytes(b"\0" * 64)
+
     def files() -> dict[Path, str]:  # the source's empty -wal/-shm: any read-only open makes them
         return {p: file_hash(p) for p in tmp_path.iterdir() if not p.name.startswith(
             f"{db_path.name}-")}
