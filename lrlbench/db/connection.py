@@ -331,9 +331,14 @@ def _switch_to_wal(connection: sqlite3.Connection) -> None:
             time.sleep(0.05)
 
 
+def read_only_uri(path: Path) -> str:
+    """The URI that opens the SQLite file at `path` read-only (`sqlite3.connect(…, uri=True)`)."""
+    return f"file:{quote(str(path.absolute()))}?mode=ro"
+
+
 def _read_only_sqlite(path: Path) -> Engine:
     """An engine that cannot modify the file at `path` (SQLite's mode=ro)."""
-    uri = f"file:{quote(str(path.absolute()))}?mode=ro"
+    uri = read_only_uri(path)
     return create_engine(
         "sqlite://", poolclass=NullPool,
         creator=lambda: sqlite3.connect(uri, uri=True, timeout=SQLITE_BUSY_TIMEOUT_MS / 1000))
@@ -344,7 +349,7 @@ def copy_sqlite(source: Path, dest: Path) -> None:
     checked and in rollback-journal mode; `dest` appears, or is replaced, all at once."""
     partial = dest.with_name(f".{dest.name}.{os.getpid()}.partial")
     try:
-        with closing(sqlite3.connect(f"file:{quote(str(source.absolute()))}?mode=ro", uri=True,
+        with closing(sqlite3.connect(read_only_uri(source), uri=True,
                                      timeout=SQLITE_BUSY_TIMEOUT_MS / 1000)) as src, \
                 closing(sqlite3.connect(partial)) as dst:
             src.backup(dst)

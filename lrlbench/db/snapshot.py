@@ -15,9 +15,8 @@ import sqlite3
 from collections import Counter
 from contextlib import closing
 from pathlib import Path
-from urllib.parse import quote
 
-from lrlbench.db.connection import Database, copy_sqlite
+from lrlbench.db.connection import Database, copy_sqlite, read_only_uri
 from lrlbench.db.errors import DatabaseError
 from lrlbench.db.models import SCHEMA_VERSION, JobState
 from lrlbench.db.schema import version_error
@@ -38,7 +37,7 @@ def snapshot(db: Database, dest: Path, *, replace: bool = False) -> Counter[JobS
         raise version_error(db, found)
     _check_destination(db.path, dest, replace=replace)
     copy_sqlite(db.path, dest)
-    with closing(sqlite3.connect(f"file:{quote(str(dest.absolute()))}?mode=ro", uri=True)) as c:
+    with closing(sqlite3.connect(read_only_uri(dest), uri=True)) as c:
         return Counter({JobState(state): n for state, n in
                         c.execute("SELECT state, count(*) FROM jobs GROUP BY state")})
 
