@@ -1,7 +1,9 @@
 """The published results reproduce: a job of `results/` rerun from scratch on today's code
-gives the stored numbers exactly, on the kind of machine that made them.
+gives the stored numbers exactly, on the kind of machine that made them; and the published
+jobs agree with each other wherever determinism says they must.
 
-Not in CI (a job at the published scale takes 20–60 minutes of one core); run it with
+The reruns are not in CI (a job at the published scale takes 20–60 minutes of one core); run
+them with
 
     MUJOCO_GL=egl python -m pytest -m published tests/test_published.py
 """
@@ -11,13 +13,13 @@ from __future__ import annotations
 import sqlite3
 import subprocess
 import sys
+from collections import defaultdict
 from pathlib import Path
 
 import pytest
 
 from lrlbench.db.provenance import cpu_model
-
-pytestmark = pytest.mark.published
+from lrlbench.methods import registry
 
 RESULTS = Path(__file__).parents[1] / "results"
 NUMBERS = ("select e.kind, e.trained_task_index, e.eval_task_id, e.global_step, e.mean_return, "
@@ -56,6 +58,7 @@ def stored(db: Path, experiment: str, job: tuple[str, str, int]
     return rows, cpu[0] if cpu else None
 
 
+@pytest.mark.published
 @pytest.mark.parametrize(("db", "experiment", "job", "command"), PUBLISHED)
 def test_a_published_job_reruns_to_its_stored_numbers(
         tmp_path: Path, db: Path, experiment: str, job: tuple[str, str, int],
@@ -73,3 +76,39 @@ def test_a_published_job_reruns_to_its_stored_numbers(
     assert done.returncode == 0, done.stderr
     rerun, _ = stored(rerun_db, experiment, job)
     assert rerun == published
+
+
+# Each adds to SAC only what past tasks give it (their replay, a penalty or projection towards
+# them, a clone of the policy that learned them), so while it trains its first task it is SAC.
+# Not CLOS (orthogonal layers), APD (decomposed weights), PackNet (prunes when the first task
+# ends), Oracle (a network per task, built up front), Multitask or the reference (other heads).
+FIRST_TASK_IS_SAC = ("sac", "er", "l2", "ewc", "mas", "agem", "gem", "clonex")
+FIRST_TASK = ("select e.kind, e.eval_task_id, e.global_step, e.mean_return, e.std_return, "
+              "e.success_rate, e.n_episodes from evaluations e where e.job_id = ? and "
+              "e.trained_task_index = 0 order by e.kind, e.global_step, e.eval_task_index")
+FINISHED = ("select j.id, j.method, j.experiment_id, j.order_id, j.seed, (select a.cpu from "
+            "attempts a where a.job_id = j.id order by a.attempt desc limit 1) from jobs j "
+            "where j.state = 'done' order by j.id")
+
+
+def test_jobs_that_train_their_first_task_as_sac_store_the_same_numbers_for_it() -> None:
+    """On one CPU model, one seed and one order, every such job's evaluations up to the end of
+    its first task are SAC's, bit for bit, whichever commit, machine and attempts computed
+    them: a resume that was not exact, or a method that changed its first task, breaks this."""
+    assert set(FIRST_TASK_IS_SAC) <= set(registry.available())
+    compared = 0
+    for db in sorted(RESULTS.glob("*.sqlite")):
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as conn:
+            groups: dict[tuple, dict[str, list[tuple]]] = defaultdict(dict)
+            for job_id, method, *key in conn.execute(FINISHED):
+                if method not in FIRST_TASK_IS_SAC:
+                    continue
+                groups[tuple(key)][f"{method} (job {job_id})"] = conn.execute(
+                    FIRST_TASK, (job_id,)).fetchall()
+        for key, jobs in groups.items():
+            (first, rows), *others = jobs.items()
+            assert rows, f"{db.name}: {first} stored no evaluation of its first task"
+            for other, other_rows in others:
+                assert other_rows == rows, f"{db.name} {key}: {other} differs from {first}"
+                compared += 1
+    assert compared >= 20, f"only {compared} pairs of published jobs share a first task"
