@@ -10,6 +10,7 @@ them with
 
 from __future__ import annotations
 
+import json
 import sqlite3
 import subprocess
 import sys
@@ -86,22 +87,26 @@ FIRST_TASK_IS_SAC = ("sac", "er", "l2", "ewc", "mas", "agem", "gem", "clonex")
 FIRST_TASK = ("select e.kind, e.eval_task_id, e.global_step, e.mean_return, e.std_return, "
               "e.success_rate, e.n_episodes from evaluations e where e.job_id = ? and "
               "e.trained_task_index = 0 order by e.kind, e.global_step, e.eval_task_index")
-FINISHED = ("select j.id, j.method, j.experiment_id, j.order_id, j.seed, (select a.cpu from "
-            "attempts a where a.job_id = j.id order by a.attempt desc limit 1) from jobs j "
-            "where j.state = 'done' order by j.id")
+FINISHED = ("select j.id, j.method, x.config_json, j.experiment_id, j.order_id, j.seed, "
+            "(select a.cpu from attempts a where a.job_id = j.id order by a.attempt desc limit 1) "
+            "from jobs j join experiments x on x.id = j.experiment_id where j.state = 'done' "
+            "order by j.id")
 
 
 def test_jobs_that_train_their_first_task_as_sac_store_the_same_numbers_for_it() -> None:
-    """On one CPU model, one seed and one order, every such job's evaluations up to the end of
-    its first task are SAC's, bit for bit, whichever commit, machine and attempts computed
-    them: a resume that was not exact, or a method that changed its first task, breaks this."""
+    """On one CPU model, one seed and one order, every such job at its method's default
+    settings stores SAC's evaluations up to the end of its first task, bit for bit, whichever
+    commit, machine and attempts computed them: a resume that was not exact, or a method that
+    changed its first task, breaks this."""
     assert set(FIRST_TASK_IS_SAC) <= set(registry.available())
     compared = 0
     for db in sorted(RESULTS.glob("*.sqlite")):
         with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as conn:
             groups: dict[tuple, dict[str, list[tuple]]] = defaultdict(dict)
-            for job_id, method, *key in conn.execute(FINISHED):
-                if method not in FIRST_TASK_IS_SAC:
+            for job_id, method, config, *key in conn.execute(FINISHED):
+                # with options of its own (the authors' variants) a method may differ from SAC
+                options = json.loads(config)["method_options"]
+                if method not in FIRST_TASK_IS_SAC or method in options:
                     continue
                 groups[tuple(key)][f"{method} (job {job_id})"] = conn.execute(
                     FIRST_TASK, (job_id,)).fetchall()
