@@ -15,10 +15,12 @@ import sqlite3
 import subprocess
 import sys
 from collections import defaultdict
+from contextlib import closing
 from pathlib import Path
 
 import pytest
 
+from lrlbench.db.connection import read_only_uri
 from lrlbench.db.provenance import cpu_model
 from lrlbench.methods import registry
 
@@ -53,7 +55,7 @@ PUBLISHED = [
 def stored(db: Path, experiment: str, job: tuple[str, str, int]
            ) -> tuple[list[tuple], str | None]:
     """The job's evaluations, and the CPU of the attempt that finished it."""
-    with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as conn:
+    with closing(sqlite3.connect(read_only_uri(db), uri=True)) as conn:
         rows = conn.execute(NUMBERS, (experiment, *job)).fetchall()
         cpu = conn.execute(CPU, (experiment, *job)).fetchone()
     return rows, cpu[0] if cpu else None
@@ -101,7 +103,7 @@ def test_jobs_that_train_their_first_task_as_sac_store_the_same_numbers_for_it()
     assert set(FIRST_TASK_IS_SAC) <= set(registry.available())
     compared = 0
     for db in sorted(RESULTS.glob("*.sqlite")):
-        with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as conn:
+        with closing(sqlite3.connect(read_only_uri(db), uri=True)) as conn:
             groups: dict[tuple, dict[str, list[tuple]]] = defaultdict(dict)
             for job_id, method, config, *key in conn.execute(FINISHED):
                 # with options of its own (the authors' variants) a method may differ from SAC
