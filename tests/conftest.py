@@ -225,6 +225,29 @@ def lrlbench(*args: str, cwd: Path | None = None, timeout: float = 300
                           text=True, timeout=timeout, cwd=cwd, env={**os.environ, "COLUMNS": "200"})
 
 
+# One smoke job of 640 steps a task, short leases: the run the kill-and-resume tests interrupt.
+KILLABLE_JOB = ("--algo", "sac", "--preset", "smoke", "--steps-per-task", "640",
+                "--lease-seconds", "2")
+
+
+@pytest.fixture(scope="session")
+def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Path]:
+    """The database of an uninterrupted `lrlbench run` of some arguments, made once a session:
+    every test that kills and resumes that run (on each backend, executor and mode) compares
+    against the same reference instead of remaking it."""
+    made: dict[tuple[str, ...], Path] = {}
+
+    def run(*args: str) -> Path:
+        if args not in made:
+            db = tmp_path_factory.mktemp("uninterrupted") / "reference.sqlite"
+            result = lrlbench("run", *args, "--db", str(db), cwd=db.parent)
+            assert result.returncode == 0, result.stdout + result.stderr
+            made[args] = db
+        return made[args]
+
+    return run
+
+
 def as_url(db: Path | str) -> str:
     """A database given as a SQLite file path or as a URL."""
     return db if isinstance(db, str) and "://" in db else f"sqlite:///{db}"

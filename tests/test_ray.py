@@ -9,17 +9,15 @@ import signal
 import subprocess
 import sys
 import textwrap
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 import ray
-from conftest import final_matrices, interrupted_run, lrlbench, mid_task_worker, rows
+from conftest import KILLABLE_JOB, final_matrices, interrupted_run, lrlbench, mid_task_worker, rows
 
 SMOKE = ["--preset", "smoke"]
-LONG_JOB = ["--algo", "sac", "--preset", "smoke", "--steps-per-task", "640",
-            "--lease-seconds", "2"]
 EVALUATIONS = ("select method, kind, trained_task_index, eval_task_index, global_step, "
                "mean_return from evaluations e join jobs j on j.id = e.job_id "
                "order by 1, 2, 3, 4, 5")
@@ -54,13 +52,12 @@ def test_ray_run_stores_the_same_p_matrices_as_the_local_pool(tmp_path: Path,
     assert again.returncode == 0 and "nothing to do" in again.stdout
 
 
-def test_killed_ray_worker_job_finishes_once_with_the_same_numbers(tmp_path: Path,
-                                                                    ray_address: str) -> None:
-    reference = tmp_path / "reference.sqlite"
-    assert lrlbench("run", *LONG_JOB, "--workers", "1", "--db", str(reference)).returncode == 0
+def test_killed_ray_worker_job_finishes_once_with_the_same_numbers(
+        tmp_path: Path, ray_address: str, uninterrupted: Callable[..., Path]) -> None:
+    reference = uninterrupted(*KILLABLE_JOB, "--workers", "1")  # the job on the local pool
 
     db = tmp_path / "ray.sqlite"
-    driver = subprocess.Popen([sys.executable, "-m", "lrlbench", "run", *LONG_JOB,
+    driver = subprocess.Popen([sys.executable, "-m", "lrlbench", "run", *KILLABLE_JOB,
                                "--executor", "ray", "--ray-address", ray_address,
                                "--db", str(db)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -14,7 +14,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import execute, final_matrices, interrupted_run, lrlbench, mid_task_worker, rows
+from conftest import (
+    KILLABLE_JOB,
+    execute,
+    final_matrices,
+    interrupted_run,
+    lrlbench,
+    mid_task_worker,
+    rows,
+)
 
 from lrlbench.runner.checkpoint import load
 
@@ -52,11 +60,9 @@ def test_run_stores_every_evaluation_once_and_rerun_adds_nothing(tmp_path, db_ur
 
 
 @pytest.mark.slow
-def test_sigkilled_worker_resumes_to_the_identical_p_matrix(tmp_path, db_url):
-    args = ["--algo", "sac", "--preset", "smoke", "--steps-per-task", "640", "--workers", "1",
-            "--lease-seconds", "2"]
-    reference = tmp_path / "reference.sqlite"
-    assert lrlbench("run", *args, "--db", str(reference)).returncode == 0
+def test_sigkilled_worker_resumes_to_the_identical_p_matrix(tmp_path, db_url, uninterrupted):
+    args = (*KILLABLE_JOB, "--workers", "1")
+    reference = uninterrupted(*args)
 
     db = db_url  # a SQLite file, then a PostgreSQL database
     proc = subprocess.Popen([sys.executable, "-m", "lrlbench", "run", *args, "--db", db],
@@ -90,16 +96,15 @@ ROWS = {"evaluations": "select kind, trained_task_index, eval_task_index, global
 @pytest.mark.slow
 @pytest.mark.parametrize("from_scratch", [False, True])
 def test_a_resume_keeps_no_row_an_earlier_attempt_stored_past_its_start(tmp_path, db_url,
-                                                                         from_scratch):
+                                                                         from_scratch,
+                                                                         uninterrupted):
     """A job resumed on another machine or MuJoCo build computes another continuation: what
     the killed attempt stored past the checkpoint (from scratch: everything) must not survive
     beside it. Rows altered in place stand for that other machine's numbers."""
     # a checkpoint at step 320 of the first task, evaluations every 40 steps after it
-    args = ["--algo", "sac", "--preset", "smoke", "--steps-per-task", "640", "--workers", "1",
-            "--lease-seconds", "2", "--set", "runner.eval_every=40",
-            "--set", "runner.checkpoint_every=320"]
-    reference = tmp_path / "reference.sqlite"
-    assert lrlbench("run", *args, "--db", str(reference)).returncode == 0
+    args = (*KILLABLE_JOB, "--workers", "1", "--set", "runner.eval_every=40",
+            "--set", "runner.checkpoint_every=320")
+    reference = uninterrupted(*args)
     proc = subprocess.Popen([sys.executable, "-m", "lrlbench", "run", *args, "--db", db_url],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=tmp_path)
